@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,11 @@ class CrankProfile:
 class StageResult:
     front: Front
     gra: GraCResult
+    selected: int = -1  # index into the front; GRA-C's pick unless the requirements moved it
+
+    @property
+    def pick(self) -> int:
+        return self.selected if self.selected >= 0 else self.gra.best
 
 
 @dataclass(frozen=True)
@@ -81,19 +86,15 @@ def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: 
         h = prof.optimise_durations(knots, y, winds, motion_s, h)
     tl = prof.make_timeline(h, knots)
     if settings.relax:
+        # The path error at the points depends on the knot angles only, not on their times, so
+        # relax on the first timing, then re-time for the relaxed knots.
         free = np.flatnonzero(~knots.key)
         jac = _jacobian(mech, y[0, free], y[1, free])
         fit = prof.relax_knots(knots, tl, y, winds, _point_error(mech, path), jac, path.xy,
                                settings.rmse_target_mm, n_samples=720)
         y = fit.y
         if settings.optimise_timing:
-            # Re-time for the relaxed knots, then relax once more on the new timing.
-            h = prof.optimise_durations(knots, y, winds, motion_s, tl.h)
-            tl = prof.make_timeline(h, knots)
-            y0 = np.stack([theta1[pok], theta5[pok]])
-            fit = prof.relax_knots(knots, tl, y0, winds, _point_error(mech, path), jac, path.xy,
-                                   settings.rmse_target_mm, n_samples=720)
-            y = fit.y
+            tl = prof.make_timeline(prof.optimise_durations(knots, y, winds, motion_s, tl.h), knots)
     samples = prof.sample_profile(knots, tl, y, winds, settings.samples)
     kop = knots.knot_of_point
     point_t = tl.knot_t[kop].copy()
@@ -154,27 +155,168 @@ def _stage(front: Front, stage: str) -> StageResult:
     return StageResult(front=front, gra=gra_c(front.X, front.F))
 
 
+@dataclass(frozen=True)
+class Requirements:
+    """What the selected mechanism must meet, besides the synthesis constraints.
+
+    Smoothness limits are angular velocity and acceleration standard deviations at 12 s per
+    double cycle (rescaled to other cycle times); the defaults are the paper's GRA-C figures
+    (Tables 9 and 10), so a selection is only accepted when it is no worse than the paper.
+    None switches a limit off.
+    """
+
+    rmse_mm: float = 0.74
+    key_error_mm: float = 0.05
+    vel_std: float | None = prof.REF_VEL_STD
+    acc_std: float | None = prof.REF_ACC_STD
+    max_reversals: int = 4
+    screen_candidates: int = 8  # stage-1 candidates screened by a short stage 2
+    screen_pop: int = 40
+    screen_gens: int = 40
+    stage2_tries: int = 10  # stage-2 candidates fitted, in G-C order, before giving up
+    stage1_tries: int = 3  # full stage-2 runs on screened stage-1 candidates
+
+
+def requirement_failures(metrics: dict[str, Any], req: Requirements) -> list[str]:
+    """Names of the requirements a verified mechanism misses (empty: all met)."""
+    out = []
+    if not metrics['assembles']:
+        out.append('linkage does not assemble over the whole cycle')
+    if metrics['rmse_mm'] > req.rmse_mm:
+        out.append(f"path RMSE {metrics['rmse_mm']:.3f} mm > {req.rmse_mm} mm")
+    if metrics['key_max_error_mm'] > req.key_error_mm:
+        out.append(f"key point error {metrics['key_max_error_mm']:.3f} mm > {req.key_error_mm} mm")
+    for crank, n in metrics['reversals'].items():
+        if n > req.max_reversals:
+            out.append(f'{crank} reverses {n} times > {req.max_reversals}')
+    for crank, st in metrics['crank_at_paper_timing'].items():
+        if req.vel_std is not None and st['vel_std'] > req.vel_std:
+            out.append(f"{crank} velocity std {st['vel_std']:.3f} rad/s > {req.vel_std}")
+        if req.acc_std is not None and st['acc_std'] > req.acc_std:
+            out.append(f"{crank} acceleration std {st['acc_std']:.3f} rad/s^2 > {req.acc_std}")
+    return out
+
+
+def _mechanism(s1: Stage1Choice, x2: np.ndarray, ev2: Any, j: int) -> Mechanism:
+    L3, L6, alpha, beta = (float(v) for v in x2)
+    return Mechanism(xA=s1.xA, yA=s1.yA, L1=s1.L1, L2=s1.L2, L3=L3, L4=float(ev2.L4[j]), L5=float(ev2.L5[j]),
+                     L6=L6, alpha=alpha, beta=beta, assembly=int(ev2.assembly[j]))
+
+
+def _quick_ratios(path: DesiredPath, s1: Stage1Choice, X2: np.ndarray, ev2: Any, req: Requirements,
+                  cycle_s: float) -> np.ndarray:
+    """Worst velocity-std-to-limit ratio of both cranks for each stage-2 candidate, quickly.
+
+    Exact interpolation with proportional timing (about a millisecond each): the full fit only
+    lowers the velocity std a little, while the mechanism decides most of it. Acceleration is
+    left to the full fit, as the timing decides it.
+    """
+    quick = prof.ProfileSettings(cycle_s=cycle_s, optimise_timing=False, relax=False)
+    limit = req.vel_std if req.vel_std is not None else prof.REF_VEL_STD
+    scale = cycle_s / prof.REF_CYCLE_S
+    out = np.empty(X2.shape[0])
+    for j in range(X2.shape[0]):
+        cp = fit_profile(path, _mechanism(s1, X2[j], ev2, j), s1.theta1, ev2.theta5[j], quick)
+        out[j] = float(cp.samples.omega.std(axis=1).max()) * scale / limit
+    return out
+
+
+def _screen_stage1(path: DesiredPath, ev1: Any, i: int, synth: SynthesisSettings, req: Requirements,
+                   cycle_s: float) -> float:
+    """How smooth a mechanism on top of stage-1 candidate i can be, from a short stage 2:
+    the smallest quick velocity ratio over its front (<= 1 meets the limit)."""
+    s1 = Stage1Choice.from_eval(ev1, i)
+    short = replace(synth, pop_size=req.screen_pop, n_gen=req.screen_gens)
+    try:
+        front = run_nsga2(Stage2Problem(path, s1, short), short, 'screen')
+    except SynthesisError:
+        return float('inf')
+    ev2 = evaluate_stage2(path, s1, front.X, short)
+    return float(_quick_ratios(path, s1, front.X, ev2, req, cycle_s).min())
+
+
+def _stage2_pick(path: DesiredPath, s1: Stage1Choice, synth: SynthesisSettings, profile_settings: prof.ProfileSettings,
+                 req: Requirements, progress: ProgressFn | None) -> dict[str, Any]:
+    """Stage 2 on top of s1, then the best G-C candidate that meets the requirements.
+
+    Candidates are fitted fully in G-C order, those that pass the quick velocity check first.
+    Returns the stage result, the chosen index, mechanism, profile, metrics and failures.
+    """
+    front2 = run_nsga2(Stage2Problem(path, s1, synth), synth, 'stage2', progress)
+    st2 = _stage(front2, 'stage2')
+    ev2 = evaluate_stage2(path, s1, front2.X, synth)
+    order = [int(j) for j in st2.gra.ranking]
+    if req.vel_std is not None:
+        ratio = _quick_ratios(path, s1, front2.X, ev2, req, profile_settings.cycle_s)
+        # Only candidates that can pass are worth a full fit; with none, report GRA-C's own pick.
+        order = [j for j in order if ratio[j] <= 1.0] or order[:1]
+    tried: list[dict[str, Any]] = []
+    best: dict[str, Any] | None = None
+    for j in order[:max(1, req.stage2_tries)]:
+        mech = _mechanism(s1, front2.X[j], ev2, j)
+        cp = fit_profile(path, mech, s1.theta1, ev2.theta5[j], profile_settings)
+        metrics = verify(path, mech, cp)
+        fails = requirement_failures(metrics, req)
+        tried.append(dict(index=j, gc_index=float(st2.gra.gc_index[j]), failures=fails))
+        if best is None or (not fails and best['failures']):
+            best = dict(stage=st2, index=j, mech=mech, profile=cp, metrics=metrics, failures=fails,
+                        branch=int(ev2.branch[j]))
+        if not fails:
+            break
+    assert best is not None
+    best['tried'] = tried
+    return best
+
+
 def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: prof.ProfileSettings,
-               progress: ProgressFn | None = None) -> SynthesisResult:
-    """Run both NSGA-II stages, pick each with GRA-C, fit the crank profiles and verify."""
+               progress: ProgressFn | None = None, requirements: Requirements | None = None) -> SynthesisResult:
+    """Both NSGA-II stages with GRA-C picks, checked against the requirements; profiles; checks.
+
+    The paper picks stage 1 by GRA-C alone. Its objectives (largest crank step, link length)
+    do not see how evenly crank FE will have to move, so the GRA-C pick of stage 1 may leave
+    stage 2 no smooth mechanism. Then stage-1 candidates spread along the front are screened
+    with a short stage 2, and full stage-2 runs follow in order of that screen (highest G-C
+    index among those that pass first) until the requirements are met.
+    """
+    req = requirements or Requirements(max_reversals=synth.max_reversals)
     front1 = run_nsga2(Stage1Problem(path, synth), synth, 'stage1', progress)
     st1 = _stage(front1, 'stage1')
     ev1 = evaluate_stage1(path, front1.X, synth)
-    s1 = Stage1Choice.from_eval(ev1, st1.gra.best)
-    front2 = run_nsga2(Stage2Problem(path, s1, synth), synth, 'stage2', progress)
-    st2 = _stage(front2, 'stage2')
-    ev2 = evaluate_stage2(path, s1, front2.X[st2.gra.best:st2.gra.best + 1], synth)
-    L3, L6, alpha, beta = (float(v) for v in front2.X[st2.gra.best])
-    mech = Mechanism(xA=s1.xA, yA=s1.yA, L1=s1.L1, L2=s1.L2, L3=L3, L4=float(ev2.L4[0]), L5=float(ev2.L5[0]),
-                     L6=L6, alpha=alpha, beta=beta, assembly=int(ev2.assembly[0]))
-    if progress is not None:
-        progress('profile', 0, 1)
-    cp = fit_profile(path, mech, s1.theta1, ev2.theta5[0], profile_settings)
-    metrics = verify(path, mech, cp)
-    if progress is not None:
-        progress('profile', 1, 1)
-    return SynthesisResult(path=path, mechanism=mech, branch_ab=s1.branch, branch_fe=int(ev2.branch[0]),
-                           stage1=st1, stage2=st2, profile=cp, metrics=metrics, synthesis=synth,
+    first = st1.gra.best
+    attempts: list[dict[str, Any]] = []
+    result = _stage2_pick(path, Stage1Choice.from_eval(ev1, first), synth, profile_settings, req, progress)
+    attempts.append(dict(index=first, gc_index=float(st1.gra.gc_index[first]), failures=result['failures']))
+    i1 = first
+    screen: list[dict[str, float]] = []
+    if result['failures'] and req.screen_candidates > 0:
+        n = front1.X.shape[0]
+        picks = list(dict.fromkeys(int(i) for i in np.linspace(0, n - 1, req.screen_candidates).round()))
+        picks = [i for i in picks if i != first]
+        for k, i in enumerate(picks):
+            screen.append(dict(index=i, gc_index=float(st1.gra.gc_index[i]),
+                               screen=_screen_stage1(path, ev1, i, synth, req, profile_settings.cycle_s)))
+            if progress is not None:
+                progress('screen', k + 1, len(picks))
+        passing = sorted((r for r in screen if r['screen'] <= 1.0), key=lambda r: -r['gc_index'])
+        rest = sorted((r for r in screen if r['screen'] > 1.0), key=lambda r: r['screen'])
+        for r in (passing + rest)[:req.stage1_tries]:
+            i = int(r['index'])
+            cand = _stage2_pick(path, Stage1Choice.from_eval(ev1, i), synth, profile_settings, req, progress)
+            attempts.append(dict(index=i, gc_index=r['gc_index'], failures=cand['failures']))
+            if len(cand['failures']) < len(result['failures']):
+                result, i1 = cand, i
+            if not cand['failures']:
+                break
+    s1 = Stage1Choice.from_eval(ev1, i1)
+    fails = result['failures']
+    metrics = dict(result['metrics'], requirements_met=not fails, requirement_failures=fails,
+                   selection=dict(stage1=i1, stage1_gra_c=first, stage1_screen=screen, stage1_tried=attempts,
+                                  stage2=result['index'], stage2_gra_c=result['stage'].gra.best,
+                                  stage2_tried=result['tried']))
+    st1 = StageResult(front=st1.front, gra=st1.gra, selected=i1)
+    st2 = StageResult(front=result['stage'].front, gra=result['stage'].gra, selected=result['index'])
+    return SynthesisResult(path=path, mechanism=result['mech'], branch_ab=s1.branch, branch_fe=result['branch'],
+                           stage1=st1, stage2=st2, profile=result['profile'], metrics=metrics, synthesis=synth,
                            profile_settings=profile_settings)
 
 
@@ -201,7 +343,8 @@ def to_json(res: SynthesisResult) -> dict[str, Any]:
         return dict(
             variables=list(names),
             pareto=[{'x': x.tolist(), 'f': f.tolist()} for x, f in zip(st.front.X, st.front.F)],
-            selected=st.gra.best,
+            selected=st.pick,
+            gra_c_best=st.gra.best,
             gc_index=st.gra.gc_index.tolist(),
             weights=st.gra.weights.tolist(),
             n_evals=st.front.n_evals,

@@ -19,7 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize
 
 from .points import DesiredPath
@@ -129,64 +128,104 @@ def make_timeline(h: np.ndarray, knots: Knots) -> Timeline:
     return Timeline(h=h, knot_t=arrive, depart_t=depart, cycle_s=float(t))
 
 
-def _stretches(knots: Knots) -> list[np.ndarray]:
-    """Knot index runs between stops (the last index K stands for knot 0 one cycle later)."""
+@dataclass(frozen=True)
+class SplineLayout:
+    """Which second-derivative unknowns ("moments") each knot step uses.
+
+    Step k runs from knot k to knot k + 1 (the last step closes the cycle back to knot 0). In the
+    periodic case the moments are shared around the cycle. With stops, each stretch between two
+    stops is a clamped spline with moments of its own, so the acceleration may jump at a stop,
+    where the velocity is zero.
+    """
+
+    left: np.ndarray  # (K,) moment index at the start of each step
+    right: np.ndarray  # (K,) moment index at its end
+    n_moments: int
+
+
+def spline_layout(knots: Knots) -> SplineLayout:
     K = knots.key.size
     if knots.stop_knots.size == 0:
-        return [np.arange(K + 1)]
+        left = np.arange(K)
+        return SplineLayout(left=left, right=(left + 1) % K, n_moments=K)
     bounds = list(knots.stop_knots) + [K]
-    return [np.arange(a, b + 1) for a, b in zip(bounds[:-1], bounds[1:])]
+    left = np.empty(K, dtype=int)
+    offset = 0
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        left[a:b] = offset + np.arange(b - a)
+        offset += b - a + 1
+    return SplineLayout(left=left, right=left + 1, n_moments=offset)
 
 
-def _spline(t: np.ndarray, y: np.ndarray, periodic: bool) -> CubicSpline:
-    return CubicSpline(t, y, bc_type='periodic' if periodic else 'clamped', axis=0)
+def knot_steps(y: np.ndarray, winds: np.ndarray) -> np.ndarray:
+    """Angle change over each knot step, (..., K); the closing step includes the winding."""
+    y_next = np.concatenate([y[..., 1:], y[..., :1] + winds[..., None]], axis=-1)
+    return y_next - y
 
 
-def fit_splines(knots: Knots, tl: Timeline, y: np.ndarray, wind: float) -> list[tuple[float, float, CubicSpline]]:
-    """Splines of one crank: a list of (t_start, t_end, spline over absolute time).
+def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Second derivatives at both ends of every step, for a batch of step times.
 
-    y: (K,) knot angles. The value of knot K (the closing P) is y[0] + wind.
+    h: (B, K) step times; delta: (C, K) angle steps of C curves. Returns m0, m1 of shape (B, C, K).
+    Each step contributes its part of the classic tridiagonal moment equations
+    h_(k-1) m_(k-1) + 2 (h_(k-1) + h_k) m_k + h_k m_(k+1) = 6 (d_k / h_k - d_(k-1) / h_(k-1)),
+    with zero end slopes at stops.
     """
-    K = y.size
-    yext = np.append(y, y[0] + wind)
-    periodic = knots.stop_knots.size == 0
-    out = []
-    for run in _stretches(knots):
-        ts = np.append(tl.depart_t, tl.knot_t[K])
-        # Arrival times for interior knots are their departure times (no dwell inside a stretch).
-        tk = ts[run].copy()
-        tk[-1] = tl.knot_t[run[-1]]
-        if periodic:
-            vals = yext[run] - wind * tk / tl.cycle_s
-            vals[-1] = vals[0]  # equal in exact arithmetic; make it so in floating point
-            sp = _spline(tk, vals, periodic=True)
-        else:
-            sp = _spline(tk, yext[run], periodic=False)
-        out.append((float(tk[0]), float(tk[-1]), sp))
-    return out
+    B, K = h.shape
+    U = layout.n_moments
+    L, R = layout.left, layout.right
+    A = np.zeros((B, U * U))
+    A[:, L * U + L] += 2 * h
+    A[:, R * U + R] += 2 * h
+    A[:, L * U + R] += h
+    A[:, R * U + L] += h
+    slope = delta[None, :, :] / h[:, None, :]  # (B, C, K)
+    rhs = np.zeros((B, delta.shape[0], U))
+    rhs[:, :, L] += 6 * slope
+    rhs[:, :, R] -= 6 * slope
+    m = np.linalg.solve(A.reshape(B, U, U), rhs.transpose(0, 2, 1)).transpose(0, 2, 1)
+    return m[:, :, L], m[:, :, R]
 
 
-def smoothness_integrals(knots: Knots, tl: Timeline, y: np.ndarray, wind: float) -> tuple[float, float]:
-    """Exact velocity and acceleration variance of one crank's spline over the cycle.
+@dataclass(frozen=True)
+class CrankSplines:
+    """Cubic splines of C crank curves over one timeline (piecewise, one piece per knot step)."""
 
-    var(omega) = (1/T) int theta'^2 dt - (wind/T)^2 and var(alpha) = (1/T) int theta''^2 dt (the
-    mean acceleration is 0: the velocity returns to its start). Closed form per cubic piece.
-    """
-    T = tl.cycle_s
-    int_v2 = 0.0
-    int_a2 = 0.0
-    periodic = knots.stop_knots.size == 0
-    for _, _, sp in fit_splines(knots, tl, y, wind):
-        c3, c2, c1 = sp.c[0], sp.c[1], sp.c[2]
-        h = np.diff(sp.x)
-        if periodic:
-            c1 = c1 + wind / T  # the ramp adds a constant velocity
-        int_a2 += float(np.sum(12 * c3**2 * h**3 + 12 * c3 * c2 * h**2 + 4 * c2**2 * h))
-        int_v2 += float(np.sum(1.8 * c3**2 * h**5 + 3 * c3 * c2 * h**4 + (4 / 3 * c2**2 + 2 * c3 * c1) * h**3
-                               + 2 * c2 * c1 * h**2 + c1**2 * h))
-    var_v = max(int_v2 / T - (wind / T) ** 2, 0.0)
-    var_a = max(int_a2 / T, 0.0)
-    return var_v, var_a
+    timeline: Timeline
+    y: np.ndarray  # (C, K) knot angles
+    delta: np.ndarray  # (C, K) angle steps
+    m0: np.ndarray  # (C, K) second derivative at the start of each step
+    m1: np.ndarray  # (C, K) ... and at its end
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """theta, omega, alpha at times t in [0, cycle): each (C, len(t))."""
+        tl = self.timeline
+        h = tl.h
+        k = np.clip(np.searchsorted(tl.depart_t, t, side='right') - 1, 0, h.size - 1)
+        u = np.clip((t - tl.depart_t[k]) / h[k], 0.0, None)
+        moving = u < 1.0  # otherwise t lies in the dwell at knot k + 1... or at knot 0 in a dwell
+        hk = h[k]
+        m0, m1, y0, dl = self.m0[:, k], self.m1[:, k], self.y[:, k], self.delta[:, k]
+        b = dl / hk - hk * (2 * m0 + m1) / 6
+        theta = y0 + b * hk * u + m0 * hk**2 * u**2 / 2 + (m1 - m0) * hk**2 * u**3 / 6
+        omega = b + m0 * hk * u + (m1 - m0) * hk * u**2 / 2
+        alpha = m0 + (m1 - m0) * u
+        # Dwells: t before the departure from its knot (only knots with a dwell).
+        in_dwell = t < tl.depart_t[k]
+        theta = np.where(in_dwell, self.y[:, k], theta)
+        stop = ~moving & ~in_dwell
+        theta = np.where(stop, y0 + dl, theta)
+        omega = np.where(in_dwell | stop, 0.0, omega)
+        alpha = np.where(in_dwell | stop, 0.0, alpha)
+        return theta, omega, alpha
+
+
+def fit_splines(knots: Knots, tl: Timeline, y: np.ndarray, winds: np.ndarray) -> CrankSplines:
+    """Splines through knot angles y (C, K) with net windings winds (C,)."""
+    layout = spline_layout(knots)
+    delta = knot_steps(y, np.asarray(winds, dtype=float))
+    m0, m1 = solve_moments(layout, tl.h[None, :], delta)
+    return CrankSplines(timeline=tl, y=y, delta=delta, m0=m0[0], m1=m1[0])
 
 
 def reference_scales(cycle_s: float) -> tuple[float, float]:
@@ -205,70 +244,102 @@ class Samples:
     alpha: np.ndarray  # (2, N) rad/s^2
 
 
-def sample_crank(knots: Knots, tl: Timeline, y: np.ndarray, wind: float, t: np.ndarray) -> tuple[np.ndarray, ...]:
-    """theta, omega, alpha of one crank at times t in [0, cycle)."""
-    th = np.empty_like(t)
-    om = np.zeros_like(t)
-    al = np.zeros_like(t)
-    K = y.size
-    # Dwells first: constant angle at the knot.
-    for k in range(K):
-        if knots.dwell_s[k] > 0:
-            m = (t >= tl.knot_t[k]) & (t < tl.depart_t[k])
-            th[m] = y[k]
-    periodic = knots.stop_knots.size == 0
-    for t0, t1, sp in fit_splines(knots, tl, y, wind):
-        m = (t >= t0) & (t < t1) if not periodic else np.ones_like(t, dtype=bool)
-        tt = t[m]
-        th[m] = sp(tt)
-        om[m] = sp(tt, 1)
-        al[m] = sp(tt, 2)
-        if periodic:
-            th[m] += wind * tt / tl.cycle_s
-            om[m] += wind / tl.cycle_s
-    return th, om, al
-
-
 def sample_profile(knots: Knots, tl: Timeline, y: np.ndarray, winds: tuple[float, float], n: int) -> Samples:
     t = np.arange(n) * (tl.cycle_s / n)
-    parts = [sample_crank(knots, tl, y[c], winds[c], t) for c in range(2)]
-    return Samples(t=t, theta=np.stack([p[0] for p in parts]), omega=np.stack([p[1] for p in parts]),
-                   alpha=np.stack([p[2] for p in parts]))
+    th, om, al = fit_splines(knots, tl, y, np.asarray(winds)).evaluate(t)
+    return Samples(t=t, theta=th, omega=om, alpha=al)
 
 
 def initial_durations(y: np.ndarray, winds: tuple[float, float], motion_s: float) -> np.ndarray:
-    """Time per knot step in proportion to the joint-space step (both cranks scaled alike)."""
-    yext = np.concatenate([y, (y[:, :1] + np.array(winds)[:, None])], axis=1)
-    step = np.abs(np.diff(yext, axis=1))
+    """Time per knot step in proportion to the joint-space step (both cranks alike)."""
+    step = knot_steps(y, np.asarray(winds, dtype=float))
     d = np.sqrt((step**2).sum(axis=0)) + 1e-3
     return motion_s * d / d.sum()
 
 
-def timing_cost(knots: Knots, tl: Timeline, y: np.ndarray, winds: tuple[float, float]) -> float:
-    vs, as_ = reference_scales(tl.cycle_s)
-    cost = 0.0
-    for c in range(2):
-        var_v, var_a = smoothness_integrals(knots, tl, y[c], winds[c])
-        cost += var_v / vs**2 + var_a / as_**2
+def direction_masks(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the velocity sign is prescribed on each step, for the reversal penalty.
+
+    Returns (direction (C, K), mask (C, K, 3)) for the start, the end and the velocity extremum
+    inside each step: the velocity must have the step's own direction at its start unless the
+    crank turns at its start knot, at its end unless it turns at its end knot, and inside unless
+    it turns at either. The turns themselves stay free, so only reversals that the points do not
+    have are penalised.
+    """
+    s = np.sign(delta)
+    start_ok = s == np.roll(s, 1, axis=-1)
+    end_ok = s == np.roll(s, -1, axis=-1)
+    mask = np.stack([start_ok, end_ok, start_ok & end_ok], axis=-1)
+    return s, mask
+
+
+# Weight of the reversal penalty, and the speed floor it asks for: on a step where the crank
+# must not turn, its speed stays above this fraction of the step's mean speed. A bare sign
+# condition is not enough: on a step of a few thousandths of a degree a dip of 1e-4 rad/s below
+# zero costs nothing yet adds two reversals.
+import os
+REVERSAL_PENALTY = float(os.environ.get('RP', '100'))
+MIN_SPEED_FRACTION = 0.2
+
+
+def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray,
+                 cycle_s: float) -> np.ndarray:
+    """Smoothness cost for a batch of step times h (B, K): exact integrals per cubic piece.
+
+    var(omega) = (1/T) int theta'^2 dt - (wind/T)^2 and var(alpha) = (1/T) int theta''^2 dt (the
+    mean acceleration is zero: the velocity returns to its start), summed over the cranks, each
+    scaled by the paper's figures; plus the reversal penalty.
+    """
+    m0, m1 = solve_moments(layout, h, delta)
+    hh = h[:, None, :]
+    b = delta[None] / hh - hh * (2 * m0 + m1) / 6
+    p = m0 * hh
+    q = (m1 - m0) * hh / 2
+    int_v2 = (hh * (b**2 + p**2 / 3 + q**2 / 5 + b * p + 2 * b * q / 3 + p * q / 2)).sum(axis=2)
+    int_a2 = (hh * (m0**2 + m0 * m1 + m1**2) / 3).sum(axis=2)
+    T = cycle_s
+    var_v = int_v2 / T - (winds[None, :] / T) ** 2
+    var_a = int_a2 / T
+    vs, as_ = reference_scales(T)
+    cost = (var_v / vs**2 + var_a / as_**2).sum(axis=1)
+    # Velocity on a step: omega(u) = b + p u + q u^2, u in [0, 1]; its extremum is at -p / 2q.
+    d, mask = direction_masks(delta)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        u_ext = np.clip(np.where(q != 0, -p / (2 * q), 0.0), 0.0, 1.0)
+    v = np.stack([b, b + p + q, b + p * u_ext + q * u_ext**2], axis=-1) * d[None, ..., None]
+    floor = MIN_SPEED_FRACTION * np.abs(delta)[None, ..., None] / hh[..., None]
+    short = np.minimum(v - floor, 0.0) * mask[None]
+    cost += REVERSAL_PENALTY * (short**2).sum(axis=(1, 2, 3)) / vs**2
     return cost
 
 
 def optimise_durations(knots: Knots, y: np.ndarray, winds: tuple[float, float], motion_s: float,
-                       h0: np.ndarray, maxiter: int = 200) -> np.ndarray:
-    """Knot step times that minimise the smoothness cost (softmax-parametrised, sum fixed)."""
+                       h0: np.ndarray, maxiter: int = 300) -> np.ndarray:
+    """Knot step times that minimise the smoothness cost (softmax-parametrised, sum fixed).
+
+    The gradient is a forward difference evaluated as one batch of moment solves.
+    """
+    layout = spline_layout(knots)
+    w = np.asarray(winds, dtype=float)
+    delta = knot_steps(y, w)
+    cycle_s = motion_s + float(knots.dwell_s.sum())
+    K = h0.size
     z0 = np.log(h0 / motion_s)
+    eps = 1e-6
 
     def durations(z: np.ndarray) -> np.ndarray:
-        e = np.exp(z - z.max())
-        return motion_s * e / e.sum()
+        e = np.exp(z - z.max(axis=-1, keepdims=True))
+        return motion_s * e / e.sum(axis=-1, keepdims=True)
 
-    def cost(z: np.ndarray) -> float:
-        return timing_cost(knots, make_timeline(durations(z), knots), y, winds)
+    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+        zb = np.vstack([z, z + eps * np.eye(K)])
+        c = timing_costs(knots, layout, durations(zb), delta, w, cycle_s)
+        return float(c[0]), (c[1:] - c[0]) / eps
 
-    res = minimize(cost, z0, method='L-BFGS-B', bounds=[(zi - 3.0, zi + 3.0) for zi in z0],
+    res = minimize(fun, z0, jac=True, method='L-BFGS-B', bounds=[(zi - 4.0, zi + 4.0) for zi in z0],
                    options={'maxiter': maxiter})
-    h = durations(res.x)
-    return h if cost(res.x) <= cost(z0) else h0
+    best = res.x if res.fun <= fun(z0)[0] else z0
+    return durations(best)
 
 
 PathErrorFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -313,19 +384,14 @@ def relax_knots(knots: Knots, tl: Timeline, y0: np.ndarray, winds: tuple[float, 
         return a - a.mean(axis=0, keepdims=True)
 
     # The response to a unit offset of one knot is the same for both cranks (same knot times).
-    Bv = np.empty((n_samples, nf))
-    Ba = np.empty((n_samples, nf))
-    for j, k in enumerate(free):
-        e = np.zeros(K)
-        e[k] = 1.0
-        _, Bv[:, j], Ba[:, j] = sample_crank(knots, tl, e, 0.0, t)
-    Bv = center(Bv) / scale_v
-    Ba = center(Ba) / scale_a
-    r_v, r_a = [], []
-    for c in range(2):
-        _, om0, al0 = sample_crank(knots, tl, y0[c], winds[c], t)
-        r_v.append(-center(om0) / scale_v)
-        r_a.append(-center(al0) / scale_a)
+    unit_y = np.zeros((nf, K))
+    unit_y[np.arange(nf), free] = 1.0
+    _, Bv, Ba = fit_splines(knots, tl, unit_y, np.zeros(nf)).evaluate(t)
+    Bv = center(Bv.T) / scale_v
+    Ba = center(Ba.T) / scale_a
+    _, om0, al0 = fit_splines(knots, tl, y0, np.asarray(winds)).evaluate(t)
+    r_v = [-center(om0[c]) / scale_v for c in range(2)]
+    r_a = [-center(al0[c]) / scale_a for c in range(2)]
     # Unknowns: [delta_theta1 (nf), delta_theta5 (nf)].
     smooth_M = np.zeros((4 * n_samples, 2 * nf))
     smooth_M[:n_samples, :nf] = Bv
