@@ -1,0 +1,1 @@
+"""ROS-free numerics: points, kinematics, synthesis, GRA-C selection, crank profiles."""

@@ -62,7 +62,7 @@ def crank_branch_signs(dist: np.ndarray, same_as_next: np.ndarray, branch: np.nd
 
 
 def dyad_inverse(pivot: np.ndarray, tip: np.ndarray, same_as_next: np.ndarray, branch: np.ndarray,
-                 lengths: tuple[np.ndarray, np.ndarray] | None = None) -> DyadSolution:
+                 lengths: tuple[np.ndarray | float, np.ndarray | float] | None = None) -> DyadSolution:
     """Dyad lengths (Eqs. 1-3 / 10-12) and crank angles (Eqs. 4-5) for each candidate pivot.
 
     pivot: (pop, 2); tip: (n, 2) or (pop, n, 2) points the tip must pass, in cycle order.

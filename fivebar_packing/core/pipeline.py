@@ -13,8 +13,19 @@ from .kinematics import Mechanism, count_reversals, dyad_inverse, forward
 from .points import DesiredPath
 from .selection import GraCResult, gra_c
 from .synthesis import (
-    STAGE1_VARS, STAGE2_VARS, Front, ProgressFn, Stage1Choice, Stage1Problem, Stage2Problem, SynthesisError,
-    SynthesisSettings, _same_as_next, evaluate_stage1, evaluate_stage2, run_nsga2,
+    STAGE1_VARS,
+    STAGE2_VARS,
+    Front,
+    ProgressFn,
+    Stage1Choice,
+    Stage1Problem,
+    Stage2Problem,
+    SynthesisError,
+    SynthesisSettings,
+    _same_as_next,
+    evaluate_stage1,
+    evaluate_stage2,
+    run_nsga2,
 )
 
 
@@ -107,6 +118,22 @@ def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: 
                         theta_points=theta_pts, rmse_budget_mm=settings.rmse_target_mm)
 
 
+def polyline_distance(q: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Distance (mm) of each point q (m, 2) from the closed polyline through pts (n, 2)."""
+    a, b = pts[:-1], pts[1:]
+    ab = b - a
+    L2 = np.maximum((ab**2).sum(axis=1), 1e-12)
+    t = np.clip(((q[:, None, :] - a[None]) * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)
+    nearest = a[None] + t[..., None] * ab[None]
+    return np.sqrt(((q[:, None, :] - nearest) ** 2).sum(axis=2)).min(axis=1)
+
+
+def near_pick(c: np.ndarray, p: np.ndarray, radius_mm: float = 30.0) -> np.ndarray:
+    """Mask of path samples within radius_mm of P horizontally (where the cup meets the package)."""
+    mask = np.abs(c[:, 0] - p[0]) < radius_mm
+    return mask if mask.any() else np.ones(c.shape[0], dtype=bool)
+
+
 def verify(path: DesiredPath, mech: Mechanism, cp: CrankProfile) -> dict[str, Any]:
     """Rebuild the path by forward kinematics and measure accuracy and smoothness."""
     err = forward(mech, cp.theta_points[0], cp.theta_points[1]).C - path.xy
@@ -132,6 +159,7 @@ def verify(path: DesiredPath, mech: Mechanism, cp: CrankProfile) -> dict[str, An
         return out
 
     stats = {'theta1': crank_stats(0), 'theta5': crank_stats(1)}
+    deviation = polyline_distance(dense.C, path.xy)
     dense_theta = cp.samples.theta
     closed = np.concatenate([dense_theta, dense_theta[:, :1] + np.array(cp.winds)[:, None]], axis=1)
     return dict(
@@ -141,6 +169,9 @@ def verify(path: DesiredPath, mech: Mechanism, cp: CrankProfile) -> dict[str, An
         point_error_mm=e.tolist(),
         assembles=bool(dense.assembles.all()),
         be_margin_mm=margin,
+        # Between the points the suction cup follows the joint-space splines, not the polyline.
+        path_max_deviation_mm=float(deviation.max()),
+        path_below_pick_mm=float(max(0.0, path.xy[0, 1] - dense.C[near_pick(dense.C, path.xy[0]), 1].min())),
         reversals={'theta1': int(count_reversals(closed[:1])[0]), 'theta5': int(count_reversals(closed[1:])[0])},
         cycle_s=T,
         crank=stats,
@@ -203,61 +234,33 @@ def _mechanism(s1: Stage1Choice, x2: np.ndarray, ev2: Any, j: int) -> Mechanism:
                      L6=L6, alpha=alpha, beta=beta, assembly=int(ev2.assembly[j]))
 
 
-def _quick_ratios(path: DesiredPath, s1: Stage1Choice, X2: np.ndarray, ev2: Any, req: Requirements,
-                  cycle_s: float) -> np.ndarray:
-    """Worst velocity-std-to-limit ratio of both cranks for each stage-2 candidate, quickly.
-
-    Exact interpolation with proportional timing (about a millisecond each): the full fit only
-    lowers the velocity std a little, while the mechanism decides most of it. Acceleration is
-    left to the full fit, as the timing decides it.
-    """
-    quick = prof.ProfileSettings(cycle_s=cycle_s, optimise_timing=False, relax=False)
-    limit = req.vel_std if req.vel_std is not None else prof.REF_VEL_STD
-    scale = cycle_s / prof.REF_CYCLE_S
-    out = np.empty(X2.shape[0])
-    for j in range(X2.shape[0]):
-        cp = fit_profile(path, _mechanism(s1, X2[j], ev2, j), s1.theta1, ev2.theta5[j], quick)
-        out[j] = float(cp.samples.omega.std(axis=1).max()) * scale / limit
-    return out
-
-
-def _screen_stage1(path: DesiredPath, ev1: Any, i: int, synth: SynthesisSettings, req: Requirements,
-                   cycle_s: float) -> float:
-    """How smooth a mechanism on top of stage-1 candidate i can be, from a short stage 2:
-    the smallest quick velocity ratio over its front (<= 1 meets the limit)."""
-    s1 = Stage1Choice.from_eval(ev1, i)
+def _screen_stage1(path: DesiredPath, ev1: Any, i: int, synth: SynthesisSettings, req: Requirements) -> bool:
+    """Whether a short stage 2 on top of stage-1 candidate i finds any feasible mechanism (the
+    smoothness limit included)."""
     short = replace(synth, pop_size=req.screen_pop, n_gen=req.screen_gens)
     try:
-        front = run_nsga2(Stage2Problem(path, s1, short), short, 'screen')
+        run_nsga2(Stage2Problem(path, Stage1Choice.from_eval(ev1, i), short), short, 'screen')
     except SynthesisError:
-        return float('inf')
-    ev2 = evaluate_stage2(path, s1, front.X, short)
-    return float(_quick_ratios(path, s1, front.X, ev2, req, cycle_s).min())
+        return False
+    return True
 
 
 def _stage2_pick(path: DesiredPath, s1: Stage1Choice, synth: SynthesisSettings, profile_settings: prof.ProfileSettings,
                  req: Requirements, progress: ProgressFn | None) -> dict[str, Any]:
-    """Stage 2 on top of s1, then the best G-C candidate that meets the requirements.
-
-    Candidates are fitted fully in G-C order, those that pass the quick velocity check first.
-    Returns the stage result, the chosen index, mechanism, profile, metrics and failures.
-    """
+    """Stage 2 on top of s1, then the best G-C candidate whose fitted profile meets the requirements."""
     front2 = run_nsga2(Stage2Problem(path, s1, synth), synth, 'stage2', progress)
     st2 = _stage(front2, 'stage2')
     ev2 = evaluate_stage2(path, s1, front2.X, synth)
-    order = [int(j) for j in st2.gra.ranking]
-    if req.vel_std is not None:
-        ratio = _quick_ratios(path, s1, front2.X, ev2, req, profile_settings.cycle_s)
-        # Only candidates that can pass are worth a full fit; with none, report GRA-C's own pick.
-        order = [j for j in order if ratio[j] <= 1.0] or order[:1]
     tried: list[dict[str, Any]] = []
     best: dict[str, Any] | None = None
-    for j in order[:max(1, req.stage2_tries)]:
+    for j in (int(j) for j in st2.gra.ranking[:max(1, req.stage2_tries)]):
         mech = _mechanism(s1, front2.X[j], ev2, j)
         cp = fit_profile(path, mech, s1.theta1, ev2.theta5[j], profile_settings)
         metrics = verify(path, mech, cp)
         fails = requirement_failures(metrics, req)
         tried.append(dict(index=j, gc_index=float(st2.gra.gc_index[j]), failures=fails))
+        if progress is not None:
+            progress('profile', len(tried), req.stage2_tries)
         if best is None or (not fails and best['failures']):
             best = dict(stage=st2, index=j, mech=mech, profile=cp, metrics=metrics, failures=fails,
                         branch=int(ev2.branch[j]))
@@ -270,43 +273,49 @@ def _stage2_pick(path: DesiredPath, s1: Stage1Choice, synth: SynthesisSettings, 
 
 def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: prof.ProfileSettings,
                progress: ProgressFn | None = None, requirements: Requirements | None = None) -> SynthesisResult:
-    """Both NSGA-II stages with GRA-C picks, checked against the requirements; profiles; checks.
+    """Both NSGA-II stages with GRA-C picks, profiles fitted and verified against the requirements.
 
-    The paper picks stage 1 by GRA-C alone. Its objectives (largest crank step, link length)
-    do not see how evenly crank FE will have to move, so the GRA-C pick of stage 1 may leave
-    stage 2 no smooth mechanism. Then stage-1 candidates spread along the front are screened
-    with a short stage 2, and full stage-2 runs follow in order of that screen (highest G-C
-    index among those that pass first) until the requirements are met.
+    The paper picks stage 1 by GRA-C alone. But whether crank FE can turn evenly depends on the
+    stage-1 pivot, which stage 1's objectives cannot see; with the smoothness limit of stage 2
+    (SynthesisSettings.vel_std_limit) the GRA-C pivot may leave stage 2 nothing feasible. Then
+    stage-1 candidates spread along the front are screened with a short stage 2, and the one with
+    the highest G-C index among those that admit a feasible stage 2 is taken.
     """
-    req = requirements or Requirements(max_reversals=synth.max_reversals)
+    req = requirements or Requirements(max_reversals=synth.max_reversals,
+                                       vel_std=synth.vel_std_limit)
     front1 = run_nsga2(Stage1Problem(path, synth), synth, 'stage1', progress)
     st1 = _stage(front1, 'stage1')
     ev1 = evaluate_stage1(path, front1.X, synth)
     first = st1.gra.best
-    attempts: list[dict[str, Any]] = []
-    result = _stage2_pick(path, Stage1Choice.from_eval(ev1, first), synth, profile_settings, req, progress)
-    attempts.append(dict(index=first, gc_index=float(st1.gra.gc_index[first]), failures=result['failures']))
-    i1 = first
-    screen: list[dict[str, float]] = []
-    if result['failures'] and req.screen_candidates > 0:
-        n = front1.X.shape[0]
-        picks = list(dict.fromkeys(int(i) for i in np.linspace(0, n - 1, req.screen_candidates).round()))
-        picks = [i for i in picks if i != first]
-        for k, i in enumerate(picks):
+    n = front1.X.shape[0]
+    order = [first]
+    screen: list[dict[str, Any]] = []
+    if req.screen_candidates > 0 and not _screen_stage1(path, ev1, first, synth, req):
+        screen.append(dict(index=first, gc_index=float(st1.gra.gc_index[first]), feasible=False))
+        picks = [int(i) for i in np.linspace(0, n - 1, req.screen_candidates).round()]
+        for k, i in enumerate(dict.fromkeys(i for i in picks if i != first)):
             screen.append(dict(index=i, gc_index=float(st1.gra.gc_index[i]),
-                               screen=_screen_stage1(path, ev1, i, synth, req, profile_settings.cycle_s)))
+                               feasible=_screen_stage1(path, ev1, i, synth, req)))
             if progress is not None:
                 progress('screen', k + 1, len(picks))
-        passing = sorted((r for r in screen if r['screen'] <= 1.0), key=lambda r: -r['gc_index'])
-        rest = sorted((r for r in screen if r['screen'] > 1.0), key=lambda r: r['screen'])
-        for r in (passing + rest)[:req.stage1_tries]:
-            i = int(r['index'])
+        order = [r['index'] for r in sorted(screen, key=lambda r: -r['gc_index']) if r['feasible']] or [first]
+    attempts: list[dict[str, Any]] = []
+    result: dict[str, Any] | None = None
+    i1 = first
+    for i in order[:max(1, req.stage1_tries)]:
+        try:
             cand = _stage2_pick(path, Stage1Choice.from_eval(ev1, i), synth, profile_settings, req, progress)
-            attempts.append(dict(index=i, gc_index=r['gc_index'], failures=cand['failures']))
-            if len(cand['failures']) < len(result['failures']):
-                result, i1 = cand, i
-            if not cand['failures']:
-                break
+        except SynthesisError as exc:
+            attempts.append(dict(index=i, gc_index=float(st1.gra.gc_index[i]), failures=[str(exc)]))
+            continue
+        attempts.append(dict(index=i, gc_index=float(st1.gra.gc_index[i]), failures=cand['failures']))
+        if result is None or len(cand['failures']) < len(result['failures']):
+            result, i1 = cand, i
+        if not cand['failures']:
+            break
+    if result is None:
+        raise SynthesisError('stage2: no feasible mechanism on any stage-1 candidate tried: '
+                             + '; '.join(f"#{a['index']}: {a['failures'][0]}" for a in attempts))
     s1 = Stage1Choice.from_eval(ev1, i1)
     fails = result['failures']
     metrics = dict(result['metrics'], requirements_met=not fails, requirement_failures=fails,
@@ -320,7 +329,8 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: pr
                            profile_settings=profile_settings)
 
 
-def mechanism_angles(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe: int) -> tuple[np.ndarray, np.ndarray]:
+def mechanism_angles(path: DesiredPath, mech: Mechanism, branch_ab: int,
+                     branch_fe: int) -> tuple[np.ndarray, np.ndarray]:
     """Crank angles theta1, theta5 at the desired points for a given (e.g. rounded) mechanism."""
     sames = _same_as_next(path)
     s1 = dyad_inverse(mech.A[None], path.xy, sames, np.array([float(branch_ab)]), lengths=(mech.L1, mech.L2))
@@ -342,7 +352,7 @@ def to_json(res: SynthesisResult) -> dict[str, Any]:
             return None
         return dict(
             variables=list(names),
-            pareto=[{'x': x.tolist(), 'f': f.tolist()} for x, f in zip(st.front.X, st.front.F)],
+            pareto=[{'x': x.tolist(), 'f': f.tolist()} for x, f in zip(st.front.X, st.front.F, strict=True)],
             selected=st.pick,
             gra_c_best=st.gra.best,
             gc_index=st.gra.gc_index.tolist(),

@@ -238,7 +238,7 @@ def default_points_file() -> Path:
         from ament_index_python.packages import get_package_share_directory
 
         candidates.append(Path(get_package_share_directory('fivebar_packing')) / 'config' / 'desired_path.yaml')
-    except Exception:  # noqa: BLE001 - no ament index outside a ROS install
+    except Exception:
         pass
     for c in candidates:
         if c.is_file():

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 from scipy.optimize import minimize
@@ -52,7 +53,8 @@ class ProfileSettings:
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f'{name} must be >= 0, got {v}')
         if self.total_dwell_s >= 0.8 * self.cycle_s:
-            raise ValueError(f'dwells ({self.total_dwell_s:g} s) leave too little of the {self.cycle_s:g} s cycle for motion')
+            raise ValueError(f'dwells ({self.total_dwell_s:g} s) leave too little of the '
+                             f'{self.cycle_s:g} s cycle for motion')
         if self.samples < 720:
             raise ValueError(f'at least 720 samples per cycle are needed, got {self.samples}')
         if not np.isfinite(self.rmse_target_mm) or self.rmse_target_mm < 0:
@@ -148,10 +150,10 @@ def spline_layout(knots: Knots) -> SplineLayout:
     if knots.stop_knots.size == 0:
         left = np.arange(K)
         return SplineLayout(left=left, right=(left + 1) % K, n_moments=K)
-    bounds = list(knots.stop_knots) + [K]
+    bounds = [*knots.stop_knots, K]
     left = np.empty(K, dtype=int)
     offset = 0
-    for a, b in zip(bounds[:-1], bounds[1:]):
+    for a, b in pairwise(bounds):
         left[a:b] = offset + np.arange(b - a)
         offset += b - a + 1
     return SplineLayout(left=left, right=left + 1, n_moments=offset)
@@ -171,7 +173,7 @@ def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tup
     h_(k-1) m_(k-1) + 2 (h_(k-1) + h_k) m_k + h_k m_(k+1) = 6 (d_k / h_k - d_(k-1) / h_(k-1)),
     with zero end slopes at stops.
     """
-    B, K = h.shape
+    B = h.shape[0]
     U = layout.n_moments
     L, R = layout.left, layout.right
     A = np.zeros((B, U * U))
@@ -277,8 +279,7 @@ def direction_masks(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # must not turn, its speed stays above this fraction of the step's mean speed. A bare sign
 # condition is not enough: on a step of a few thousandths of a degree a dip of 1e-4 rad/s below
 # zero costs nothing yet adds two reversals.
-import os
-REVERSAL_PENALTY = float(os.environ.get('RP', '100'))
+REVERSAL_PENALTY = 100.0
 MIN_SPEED_FRACTION = 0.2
 
 

@@ -16,7 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pymoo.algorithms.moo.nsga2 import NSGA2
+from pymoo.core.evaluator import Evaluator
+from pymoo.core.population import Population
 from pymoo.core.problem import Problem
+from pymoo.operators.sampling.rnd import FloatRandomSampling
+from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
 from pymoo.termination import get_termination
 
 from .kinematics import DyadSolution, count_reversals, dyad_inverse, max_step, unit
@@ -39,11 +43,18 @@ class SynthesisSettings:
     pop_size: int = 100
     n_gen: int = 100  # the fronts hardly move after 100 generations (bench: 100 vs 200)
     seed: int = 1
+    oversample: int = 20  # the start population is the best 1/oversample of a Latin hypercube
     max_reversals: int = 4
     crank_clearance_mm: float = 60.0  # Eq. 16: yA - L1 > clearance
     # Eq. 21 keeps B-D-E off its stretched and folded poses; this is the least distance (mm) of
     # |BE| from those limits, so that the loop keeps one assembly mode and some transmission.
     be_margin_mm: float = 2.0
+    # Beyond the paper: a limit on how unevenly the cranks may turn, as the standard deviation of
+    # angular velocity (rad/s at a 12 s double cycle) of a quick proxy profile (see
+    # velocity_std_proxy). The paper's objectives (largest step, link length) cannot see it, and
+    # their Pareto front is full of mechanisms whose crank FE turns in fits. None: no limit.
+    # The default is the paper's GRA-C figure (Table 9), so the selection is never worse.
+    vel_std_limit: float | None = 0.91
     stage1_lower: tuple[float, float] = (0.0, 0.0)  # Eq. 14
     stage1_upper: tuple[float, float] = (1000.0, 1000.0)
     stage2_lower: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # Eq. 19
@@ -54,6 +65,8 @@ class SynthesisSettings:
             raise ValueError(f'population {self.pop_size} is too small (at least 4)')
         if self.n_gen < 1:
             raise ValueError(f'generations must be at least 1, got {self.n_gen}')
+        if self.oversample < 1:
+            raise ValueError(f'oversample must be at least 1, got {self.oversample}')
         if not 0 <= self.seed < 2**32:
             raise ValueError(f'seed must lie in 0..2**32-1, got {self.seed}')
 
@@ -170,7 +183,7 @@ class Stage2Eval:
     assembly: np.ndarray  # (pop,) side of D relative to B->E at the first point
     be_margin: np.ndarray  # (pop,) mm, smallest distance of |BE| from the singular limits
     F: np.ndarray
-    G: np.ndarray  # (pop, 5)
+    G: np.ndarray  # (pop, 6)
 
 
 def evaluate_stage2(
@@ -214,6 +227,8 @@ def evaluate_stage2(
             g_lo + settings.be_margin_mm,
             side_changes.astype(float),
             MIN_LINK_MM - np.minimum(sol.crank, sol.reach_min),
+            (velocity_std_proxy(s1.theta1, sol.theta) - settings.vel_std_limit
+             if settings.vel_std_limit is not None else np.zeros(pop)),
         ]).astype(float)
         F = np.column_stack([max_step(sol.theta), L3 + L4 + sol.crank + L6])
         packs.append(dict(
@@ -232,6 +247,29 @@ def evaluate_stage2(
     )
 
 
+def velocity_std_proxy(theta1: np.ndarray, theta5: np.ndarray, cycle_s: float = 12.0) -> np.ndarray:
+    """Angular-velocity standard deviation of both cranks, the larger of the two, per candidate.
+
+    A quick stand-in for the fitted profile: each step between points takes a time in
+    proportion to the joint-space step, and the crank moves at constant speed within it.
+    theta1: (n,) or (pop, n); theta5: (pop, n). The fitted profile is smoother still (its
+    timing is optimised), so this errs on the safe side.
+    """
+    d1 = np.broadcast_to(np.diff(theta1, axis=-1), (*theta5.shape[:-1], theta5.shape[-1] - 1))
+    d5 = np.diff(theta5, axis=-1)
+    s = np.sqrt(d1**2 + d5**2)
+    total = s.sum(axis=-1, keepdims=True)
+    h = cycle_s * s / np.where(total > 0, total, 1.0)
+    out = np.zeros(theta5.shape[:-1])
+    for d in (d1, d5):
+        with np.errstate(divide='ignore', invalid='ignore'):
+            v = np.where(h > 0, d / h, 0.0)
+        mean = d.sum(axis=-1, keepdims=True) / cycle_s
+        var = (h * (v - mean) ** 2).sum(axis=-1) / cycle_s
+        out = np.maximum(out, np.sqrt(var))
+    return out
+
+
 class Stage1Problem(Problem):
     """Stage 1 as a vectorised pymoo problem (the whole population in one call)."""
 
@@ -241,7 +279,7 @@ class Stage1Problem(Problem):
         self.path = path
         self.settings = settings
 
-    def _evaluate(self, x, out, *args, **kwargs):  # noqa: ANN001 - pymoo's signature
+    def _evaluate(self, x, out, *args, **kwargs):
         ev = evaluate_stage1(self.path, x, self.settings)
         out['F'] = ev.F
         out['G'] = ev.G
@@ -251,13 +289,13 @@ class Stage2Problem(Problem):
     """Stage 2 as a vectorised pymoo problem, on top of the chosen stage-1 mechanism."""
 
     def __init__(self, path: DesiredPath, s1: Stage1Choice, settings: SynthesisSettings):
-        super().__init__(n_var=4, n_obj=2, n_ieq_constr=5,
+        super().__init__(n_var=4, n_obj=2, n_ieq_constr=6,
                          xl=np.array(settings.stage2_lower), xu=np.array(settings.stage2_upper))
         self.path = path
         self.s1 = s1
         self.settings = settings
 
-    def _evaluate(self, x, out, *args, **kwargs):  # noqa: ANN001 - pymoo's signature
+    def _evaluate(self, x, out, *args, **kwargs):
         ev = evaluate_stage2(self.path, self.s1, x, self.settings)
         out['F'] = ev.F
         out['G'] = ev.G
@@ -276,9 +314,28 @@ class Front:
     history_best: list[tuple[float, float]] = field(default_factory=list)
 
 
+def seeded_start(problem: Problem, settings: SynthesisSettings) -> Population:
+    """Initial population: the best pop_size of a Latin hypercube of oversample x pop_size points.
+
+    The stage-2 landscape has narrow basins of small, smooth mechanisms that a plain random start
+    of 100 often misses; a vectorised evaluation of a few thousand candidates costs a few
+    milliseconds and finds them far more reliably. Ranked by NSGA-II's own survival
+    (constrained domination, then crowding).
+    """
+    n = settings.pop_size * settings.oversample
+    rng = np.random.default_rng(settings.seed)
+    # Latin hypercube: one stratum per sample in every variable, strata shuffled independently.
+    u = (rng.permuted(np.tile(np.arange(n), (problem.n_var, 1)), axis=1).T + rng.random((n, problem.n_var))) / n
+    X = problem.xl + u * (problem.xu - problem.xl)
+    pop = Population.new(X=X)
+    Evaluator().eval(problem, pop)
+    return RankAndCrowding().do(problem, pop, n_survive=settings.pop_size, random_state=rng)
+
+
 def run_nsga2(problem: Problem, settings: SynthesisSettings, stage: str, progress: ProgressFn | None = None) -> Front:
     """Run NSGA-II generation by generation (so progress can be reported) and return its front."""
-    algorithm = NSGA2(pop_size=settings.pop_size, eliminate_duplicates=True)
+    start = seeded_start(problem, settings) if settings.oversample > 1 else FloatRandomSampling()
+    algorithm = NSGA2(pop_size=settings.pop_size, sampling=start, eliminate_duplicates=True)
     algorithm.setup(problem, termination=get_termination('n_gen', settings.n_gen), seed=settings.seed, verbose=False)
     while algorithm.has_next():
         algorithm.next()

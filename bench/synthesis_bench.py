@@ -1,0 +1,98 @@
+"""Synthesis wall time: the vectorised pipeline against a pymoo ElementwiseProblem baseline.
+
+Both run the same two NSGA-II stages (same settings, same seed) in this one process; the
+baseline evaluates one candidate per call, the way a pymoo ElementwiseProblem does.
+Prints a table and writes bench/results/synthesis.json.
+
+  .venv/bin/python bench/synthesis_bench.py [--repeat N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+from pymoo.core.problem import ElementwiseProblem
+
+from fivebar_packing.core.pipeline import synthesize
+from fivebar_packing.core.points import default_points_file, load_points
+from fivebar_packing.core.profile import ProfileSettings
+from fivebar_packing.core.synthesis import (
+    Stage1Choice,
+    Stage1Problem,
+    Stage2Problem,
+    SynthesisSettings,
+    evaluate_stage1,
+    evaluate_stage2,
+    run_nsga2,
+)
+
+
+class ElementwiseStage1(ElementwiseProblem):
+    def __init__(self, base: Stage1Problem):
+        super().__init__(n_var=base.n_var, n_obj=2, n_ieq_constr=base.n_ieq_constr, xl=base.xl, xu=base.xu)
+        self.base = base
+
+    def _evaluate(self, x, out, *args, **kwargs):
+        ev = evaluate_stage1(self.base.path, x[None], self.base.settings)
+        out['F'], out['G'] = ev.F[0], ev.G[0]
+
+
+class ElementwiseStage2(ElementwiseProblem):
+    def __init__(self, base: Stage2Problem):
+        super().__init__(n_var=base.n_var, n_obj=2, n_ieq_constr=base.n_ieq_constr, xl=base.xl, xu=base.xu)
+        self.base = base
+
+    def _evaluate(self, x, out, *args, **kwargs):
+        ev = evaluate_stage2(self.base.path, self.base.s1, x[None], self.base.settings)
+        out['F'], out['G'] = ev.F[0], ev.G[0]
+
+
+def two_stages(path, synth, elementwise: bool) -> float:
+    t0 = time.perf_counter()
+    p1 = Stage1Problem(path, synth)
+    f1 = run_nsga2(ElementwiseStage1(p1) if elementwise else p1, synth, 'stage1')
+    ev1 = evaluate_stage1(path, f1.X, synth)
+    s1 = Stage1Choice.from_eval(ev1, int(np.argmin(f1.F[:, 0])))
+    p2 = Stage2Problem(path, s1, synth)
+    run_nsga2(ElementwiseStage2(p2) if elementwise else p2, synth, 'stage2')
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument('--repeat', type=int, default=3)
+    args = ap.parse_args()
+    path = load_points(default_points_file())
+    rows = []
+    synth = SynthesisSettings()
+    full = min(_timed(lambda: synthesize(path, synth, ProfileSettings())) for _ in range(args.repeat))
+    vec = min(two_stages(path, synth, False) for _ in range(args.repeat))
+    elem = min(two_stages(path, synth, True) for _ in range(max(1, args.repeat // 2)))
+    rows.append(dict(case='default (pop 100, 100 gens)', full_pipeline_s=full, two_stages_vectorised_s=vec,
+                     two_stages_elementwise_s=elem, speedup=elem / vec))
+    for pop, gens in ((200, 100), (400, 100), (100, 200), (100, 400), (100, 800)):
+        s = SynthesisSettings(pop_size=pop, n_gen=gens)
+        rows.append(dict(case=f'pop {pop}, {gens} gens', two_stages_vectorised_s=two_stages(path, s, False)))
+    print(f"{'case':<28} {'full (s)':>9} {'vectorised (s)':>15} {'elementwise (s)':>16} {'speed-up':>9}")
+    for r in rows:
+        print(f"{r['case']:<28} {r.get('full_pipeline_s', float('nan')):9.2f} {r['two_stages_vectorised_s']:15.2f} "
+              f"{r.get('two_stages_elementwise_s', float('nan')):16.2f} {r.get('speedup', float('nan')):9.1f}")
+    out = Path(__file__).with_name('results')
+    out.mkdir(exist_ok=True)
+    (out / 'synthesis.json').write_text(json.dumps(dict(machine=platform.platform(), python=platform.python_version(),
+                                                         rows=rows), indent=1))
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,260 @@
+"""fivebar-synth: synthesise the five-bar packing mechanism and compare it with the paper.
+
+  fivebar-synth run --out DIR [--points FILE] [--seed N] [--pop N] [--gens N] [--cycle-s S]
+  fivebar-synth evaluate --xA .. --yA .. --L3 .. --L6 .. --alpha .. --beta .. [--points FILE] [--json]
+
+Bad input (points file, option values) exits with status 2 and one line naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from ..core import paper
+from ..core.compare import comparison
+from ..core.kinematics import forward
+from ..core.pipeline import synthesize, to_json
+from ..core.points import DesiredPath, PointsError, default_points_file, load_points
+from ..core.profile import ProfileSettings
+from ..core.synthesis import Stage1Choice, SynthesisError, SynthesisSettings, evaluate_stage1, evaluate_stage2
+
+PROG = 'fivebar-synth'
+
+
+class UsageError(Exception):
+    """Bad command-line input: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, no usage dump
+        raise UsageError(message)
+
+
+def _int_in(lo: int, hi: int, what: str) -> Any:
+    def conv(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{what} must be an integer, got {s!r}') from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f'{what} must lie in {lo}..{hi}, got {v}')
+        return v
+
+    return conv
+
+
+def _float_in(lo: float, hi: float, what: str, lo_open: bool = False) -> Any:
+    def conv(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{what} must be a number, got {s!r}') from None
+        if not math.isfinite(v) or v > hi or v < lo or (lo_open and v == lo):
+            bound = f'({lo}, {hi}]' if lo_open else f'[{lo}, {hi}]'
+            raise argparse.ArgumentTypeError(f'{what} must be finite and in {bound}, got {s}')
+        return v
+
+    return conv
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description='Five-bar packing mechanism synthesis (NSGA-II + GRA-C).')
+    sub = p.add_subparsers(dest='command', required=True, parser_class=_Parser)
+    run = sub.add_parser('run', help='both stages, selection, crank profiles, plots and result.json')
+    run.add_argument('--out', required=True, type=Path, help='output folder (created if missing)')
+    run.add_argument('--points', type=Path, help='points file (.yaml or .csv); default: Table 2')
+    run.add_argument('--seed', type=_int_in(0, 2**32 - 1, '--seed'), default=1)
+    run.add_argument('--pop', type=_int_in(4, 5000, '--pop'), default=100, help='population (default 100)')
+    run.add_argument('--gens', type=_int_in(1, 100000, '--gens'), default=100, help='generations (default 100)')
+    run.add_argument('--cycle-s', type=_float_in(1.0, 3600.0, '--cycle-s'), default=12.0,
+                     help='time of the whole double cycle P->M->P->N->P in s (default 12: 6 s per pick-and-place)')
+    run.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    run.add_argument('--quiet', action='store_true', help='no progress and no table')
+    ev = sub.add_parser('evaluate', help='derived links, objectives and constraints of one mechanism')
+    for name, what in (('--xA', 'mm'), ('--yA', 'mm'), ('--L3', 'mm'), ('--L6', 'mm'), ('--alpha', 'rad'),
+                       ('--beta', 'rad')):
+        ev.add_argument(name, required=True, type=_float_in(-1e6, 1e6, name), help=what)
+    ev.add_argument('--points', type=Path)
+    ev.add_argument('--json', action='store_true', help='print JSON')
+    return p
+
+
+def _load(path: Path | None) -> DesiredPath:
+    return load_points(path if path is not None else default_points_file())
+
+
+def evaluate_mechanism(path: DesiredPath, xA: float, yA: float, L3: float, L6: float, alpha: float,
+                       beta: float, synth: SynthesisSettings | None = None) -> dict[str, Any]:
+    """L1, L2, L4, L5, both stages' objectives and constraint values of one mechanism."""
+    synth = synth or SynthesisSettings()
+    ev1 = evaluate_stage1(path, np.array([[xA, yA]]), synth)
+    s1 = Stage1Choice.from_eval(ev1, 0)
+    ev2 = evaluate_stage2(path, s1, np.array([[L3, L6, alpha, beta]]), synth)
+    g1, g2 = ev1.G[0], ev2.G[0]
+    return dict(
+        L1=float(ev1.L1[0]), L2=float(ev1.L2[0]), L4=float(ev2.L4[0]), L5=float(ev2.L5[0]),
+        stage1=dict(
+            f=ev1.F[0].tolist(), branch_ab=int(ev1.branch[0]), reversals=int(ev1.reversals[0]),
+            constraints={'reversals_minus_max': float(g1[0]), 'clearance_mm_minus_yA_plus_L1': float(g1[1]),
+                         'min_link_mm_minus_shortest': float(g1[2])},
+            feasible=bool((g1 <= 0).all()),
+        ),
+        stage2=dict(
+            f=ev2.F[0].tolist(), branch_fe=int(ev2.branch[0]), reversals=int(ev2.reversals[0]),
+            constraints={'reversals_minus_max': float(g2[0]), 'be_max_minus_L3_plus_L4_mm': float(g2[1]),
+                         'abs_L3_minus_L4_minus_be_min_mm': float(g2[2]), 'assembly_side_changes': float(g2[3]),
+                         'min_link_mm_minus_shortest': float(g2[4])},
+            be_margin_mm=float(ev2.be_margin[0]), feasible=bool((g2 <= 0).all()),
+        ),
+    )
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    path = _load(args.points)
+    res = evaluate_mechanism(path, args.xA, args.yA, args.L3, args.L6, args.alpha, args.beta)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"L1 = {res['L1']:.4f} mm  L2 = {res['L2']:.4f} mm  L4 = {res['L4']:.4f} mm  L5 = {res['L5']:.4f} mm")
+        for st in ('stage1', 'stage2'):
+            d = res[st]
+            print(f"{st}: f1 = {d['f'][0]:.5f} rad  f2 = {d['f'][1]:.3f} mm  reversals {d['reversals']}  "
+                  f"{'feasible' if d['feasible'] else 'INFEASIBLE'}  " +
+                  '  '.join(f'{k}={v:.4g}' for k, v in d['constraints'].items()))
+    return 0
+
+
+def _atomic_write(target: Path, text: str) -> None:
+    tmp = target.with_name(f'.{target.name}.{os.getpid()}.tmp')
+    tmp.write_text(text)
+    os.replace(tmp, target)
+
+
+class _Progress:
+    """A progress bar on a terminal, plain lines otherwise (or nothing when quiet)."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self._bar: Any = None
+        self._tasks: dict[str, Any] = {}
+        self._last: dict[str, int] = {}
+
+    def __enter__(self) -> _Progress:
+        if not self.quiet and self.tty:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(TextColumn('{task.description:>8}'), BarColumn(),
+                                 TextColumn('{task.completed}/{task.total}'), TimeElapsedColumn())
+            self._bar.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(None, None, None)
+
+    def __call__(self, stage: str, k: int, n: int) -> None:
+        if self.quiet:
+            return
+        if self._bar is not None:
+            if stage not in self._tasks:
+                self._tasks[stage] = self._bar.add_task(stage, total=n)
+            self._bar.update(self._tasks[stage], completed=k, total=n)
+        elif k == n or k - self._last.get(stage, -10**9) >= max(1, n // 4):
+            self._last[stage] = k
+            print(f'{PROG}: {stage} {k}/{n}', file=sys.stderr)
+
+
+def _table(comp: dict[str, Any], res: dict[str, Any]) -> str:
+    m = res['mechanism']
+    t5, t8 = paper.TABLE5['gra_c'], paper.TABLE8['gra_c']
+    rows = [('', 'paper (GRA-C)', 'ours (selected)')]
+    rows.append(('Table 5', '', ''))
+    for k in ('xA', 'yA', 'L1', 'L2'):
+        rows.append((f'  {k} (mm)', f'{t5[k]:.2f}', f'{m[k]:.2f}'))
+    rows.append(('Table 8', '', ''))
+    for k, u in (('L3', 'mm'), ('L4', 'mm'), ('L5', 'mm'), ('L6', 'mm'), ('alpha', 'rad'), ('beta', 'rad')):
+        rows.append((f'  {k} ({u})', f'{t8[k]:.4f}', f'{m[k]:.4f}'))
+    rows.append(('  L1+...+L6 (mm)', f"{comp['total_length']['paper']:.0f}", f"{comp['total_length']['ours']:.1f}"))
+    met = res['metrics']['crank_at_paper_timing']
+    v9, a10 = paper.TABLE9['gra_c'], paper.TABLE10['gra_c']
+    for crank in ('theta1', 'theta5'):
+        st = met[crank]
+        rows.append((f'Table 9, {crank} (rad/s)', f'{v9[0]:.2f} / {v9[1]:.2f} / {v9[2]:.2f}',
+                     f"{st['vel_min']:.2f} / {st['vel_max']:.2f} / {st['vel_std']:.2f}"))
+        rows.append((f'Table 10, {crank} (rad/s^2)', f'{a10[0]:.2f} / {a10[1]:.2f} / {a10[2]:.2f}',
+                     f"{st['acc_min']:.2f} / {st['acc_max']:.2f} / {st['acc_std']:.2f}"))
+    rows.append(('RMSE (mm)', f"{comp['rmse']['paper']:.2f}", f"{comp['rmse']['ours']:.3f}"))
+    dom = 'yes' if comp['fronts_dominate_paper'] else 'NO'
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ['  '.join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    lines.append('(velocity/acceleration: lowest / highest / std at 6 s per pick-and-place, 12 s per double cycle)')
+    lines.append(f'Our fronts weakly dominate every NSGA-II row of Tables 5 and 8 (our objectives): {dom}')
+    return '\n'.join(lines)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    path = _load(args.points)
+    synth = SynthesisSettings(pop_size=args.pop, n_gen=args.gens, seed=args.seed)
+    profile = ProfileSettings(cycle_s=args.cycle_s)
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f'--out {out} exists and is not a folder')
+    t0 = time.perf_counter()
+    with _Progress(args.quiet) as progress:
+        res = synthesize(path, synth, profile, progress=progress)
+    elapsed = time.perf_counter() - t0
+    doc = to_json(res)
+    comp = comparison(path, doc, synth)
+    doc['comparison'] = comp
+    doc['metrics']['synthesis_wall_s'] = elapsed
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out / 'result.json', json.dumps(doc, indent=1))
+    if not args.no_plots:
+        from . import plots
+
+        mech = res.mechanism
+        dense = forward(mech, res.profile.samples.theta[0], res.profile.samples.theta[1]).C
+        plots.plot_fronts(doc, comp, out)
+        plots.plot_profiles(doc, out)
+        plots.plot_path(doc, dense, out)
+    if not args.quiet:
+        print(_table(comp, doc))
+        met = doc['metrics']
+        status = 'met' if met['requirements_met'] else 'NOT met: ' + '; '.join(met['requirement_failures'])
+        print(f'requirements {status}')
+        print(f'synthesis took {elapsed:.2f} s; wrote {out / "result.json"}')
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        if args.command == 'evaluate':
+            return _cmd_evaluate(args)
+        return _cmd_run(args)
+    except (UsageError, PointsError, SynthesisError, ValueError) as exc:
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 130
+    except Exception as exc:  # an internal fault: one line, the traceback only on request
+        if os.environ.get('FIVEBAR_DEBUG'):
+            raise
+        print(f'{PROG}: internal error: {type(exc).__name__}: {exc} (set FIVEBAR_DEBUG=1 for a traceback)',
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

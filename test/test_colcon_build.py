@@ -1,0 +1,48 @@
+"""`colcon build` of the package in a scratch workspace gives the layout `ros2 run` needs."""
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _console_scripts() -> list[str]:
+    text = (ROOT / 'setup.py').read_text()
+    block = text[text.index("'console_scripts'"):]
+    block = block[:block.index(']')]
+    return re.findall(r"'([\w\-]+) = ", block)
+
+
+def _package_files() -> list[str]:
+    out = subprocess.run(['git', 'ls-files', '--cached', '--others', '--exclude-standard'], cwd=ROOT,
+                         check=True, capture_output=True, text=True).stdout.split('\n')
+    return [f for f in out if f and (ROOT / f).is_file()]
+
+
+def test_colcon_build_installs_ros2_run_layout(tmp_path):
+    colcon = Path(sys.executable).with_name('colcon')
+    if not colcon.exists():
+        pytest.fail('colcon is not installed in the venv (scripts/bootstrap installs it)')
+    src = tmp_path / 'src' / 'fivebar_packing'
+    for rel in _package_files():
+        dst = src / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / rel, dst)
+    proc = subprocess.run([str(colcon), 'build', '--event-handlers', 'console_direct-'], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    prefix = tmp_path / 'install' / 'fivebar_packing'
+    scripts = _console_scripts()
+    assert 'fivebar-synth' in scripts
+    for name in scripts:
+        assert (prefix / 'lib' / 'fivebar_packing' / name).is_file(), name
+    share = prefix / 'share' / 'fivebar_packing'
+    assert (share / 'package.xml').is_file()
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'fivebar_packing').is_file()
+    for cfg in (ROOT / 'config').iterdir():
+        assert (share / 'config' / cfg.name).is_file(), cfg.name
