@@ -56,6 +56,7 @@ BAD_ARGS = [
     (['evaluate', '--xA', '1'], 'required'),
     (['evaluate', '--xA', 'inf', '--yA', '1', '--L3', '1', '--L6', '1', '--alpha', '1', '--beta', '1'], '--xA'),
     (['bogus'], 'invalid choice'),
+    (['run', '--out', 'x', '--vel-std-limit', '0'], '--vel-std-limit'),
 ]
 
 
@@ -82,6 +83,14 @@ def test_bad_points_files_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and 'Traceback' not in err[0]
     assert not (tmp_path / 'o').exists()  # nothing written on bad input
+
+
+def test_smoothness_limit_can_be_switched_off(tmp_path):
+    out = tmp_path / 'o'
+    assert main(['run', '--out', str(out), '--pop', '20', '--gens', '5', '--vel-std-limit', 'none', '--quiet',
+                 '--no-plots']) == 0
+    doc = json.loads((out / 'result.json').read_text())
+    assert doc['settings']['synthesis']['vel_std_limit'] is None
 
 
 def test_unreachable_points_exit_2(tmp_path, capsys):

@@ -12,6 +12,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _front(ax: Any, stage: dict[str, Any], rows: list[dict[str, Any]], title: str, f1: str, f2: str) -> None:
     F = np.array([p['f'] for p in stage['pareto']])
     ax.scatter(F[:, 0], F[:, 1], s=12, c='tab:blue', label='our Pareto front')
@@ -36,11 +43,7 @@ def plot_fronts(res: dict[str, Any], comp: dict[str, Any], out: Path) -> Path:
            'f1 = max |dtheta1| (rad)', 'f2 = L1 + L2 (mm)')
     _front(axes[1], res['stage2'], comp['stage2_rows'], 'Stage 2: compensation (paper rows on its own pivot)',
            'f1 = max |dtheta5| (rad)', 'f2 = L3 + L4 + L5 + L6 (mm)')
-    fig.tight_layout()
-    path = out / 'pareto_fronts.png'
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / 'pareto_fronts.png')
 
 
 def plot_profiles(res: dict[str, Any], out: Path) -> Path:
@@ -66,11 +69,7 @@ def plot_profiles(res: dict[str, Any], out: Path) -> Path:
         axes[2, col].set_xlabel(f"time (s), double cycle of {prof['cycle_s']:g} s")
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = out / 'crank_profiles.png'
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / 'crank_profiles.png')
 
 
 def plot_path(res: dict[str, Any], rebuilt: np.ndarray, out: Path) -> Path:
@@ -90,8 +89,4 @@ def plot_path(res: dict[str, Any], rebuilt: np.ndarray, out: Path) -> Path:
     ax.set_title(f'Desired points and rebuilt path (RMSE {rmse:.2f} mm)')
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = out / 'path.png'
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / 'path.png')

@@ -66,6 +66,12 @@ def _float_in(lo: float, hi: float, what: str, lo_open: bool = False) -> Any:
     return conv
 
 
+def _limit(s: str) -> float | None:
+    if s.strip().lower() == 'none':
+        return None
+    return _float_in(0.0, 100.0, '--vel-std-limit', lo_open=True)(s)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description='Five-bar packing mechanism synthesis (NSGA-II + GRA-C).')
     sub = p.add_subparsers(dest='command', required=True, parser_class=_Parser)
@@ -77,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument('--gens', type=_int_in(1, 100000, '--gens'), default=100, help='generations (default 100)')
     run.add_argument('--cycle-s', type=_float_in(1.0, 3600.0, '--cycle-s'), default=12.0,
                      help='time of the whole double cycle P->M->P->N->P in s (default 12: 6 s per pick-and-place)')
+    run.add_argument('--vel-std-limit', type=_limit, default=0.91,
+                     help="largest crank velocity std (rad/s at a 12 s double cycle) a selected mechanism may "
+                          "have; default 0.91 (the paper's); 'none' switches the limit off")
     run.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     run.add_argument('--quiet', action='store_true', help='no progress and no table')
     ev = sub.add_parser('evaluate', help='derived links, objectives and constraints of one mechanism')
@@ -204,7 +213,7 @@ def _table(comp: dict[str, Any], res: dict[str, Any]) -> str:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     path = _load(args.points)
-    synth = SynthesisSettings(pop_size=args.pop, n_gen=args.gens, seed=args.seed)
+    synth = SynthesisSettings(pop_size=args.pop, n_gen=args.gens, seed=args.seed, vel_std_limit=args.vel_std_limit)
     profile = ProfileSettings(cycle_s=args.cycle_s)
     out: Path = args.out
     if out.exists() and not out.is_dir():
