@@ -27,6 +27,8 @@ setup(
     entry_points={
         'console_scripts': [
             'fivebar-synth = fivebar_packing.cli.synth:main',
+            'synthesis_node = fivebar_packing.nodes.synthesis_node:main',
+            'trajectory_node = fivebar_packing.nodes.trajectory_node:main',
         ],
     },
 )

@@ -10,6 +10,7 @@ import numpy as np
 
 from . import profile as prof
 from .kinematics import Mechanism, count_reversals, dyad_inverse, forward
+from .motion import CycleEvent, CycleProfile
 from .points import DesiredPath
 from .selection import GraCResult, gra_c
 from .synthesis import (
@@ -340,6 +341,32 @@ def mechanism_angles(path: DesiredPath, mech: Mechanism, branch_ab: int,
     D = B + mech.L3 * np.column_stack([np.cos(theta2 + mech.beta), np.sin(theta2 + mech.beta)])
     s5 = dyad_inverse(mech.F[None], D, sames, np.array([float(branch_fe)]), lengths=(mech.L5, mech.L4))
     return theta1, s5.theta[0]
+
+
+def cycle_profile(path: DesiredPath, cp: CrankProfile) -> CycleProfile:
+    """The fitted profile as a streamable cycle: samples closed at the cycle end, P/M/N events."""
+    tl = cp.timeline
+    kop = cp.knots.knot_of_point
+    s = cp.samples
+    winds = np.array(cp.winds)
+    t = np.append(s.t, tl.cycle_s)
+    pos = np.concatenate([s.theta, s.theta[:, :1] + winds[:, None]], axis=1)
+    vel = np.concatenate([s.omega, s.omega[:, :1]], axis=1)
+    acc = np.concatenate([s.alpha, s.alpha[:, :1]], axis=1)
+    events = []
+    for name, point in (('pick:P', 0), ('place:M', path.place_m), ('pick:P', path.boundary), ('place:N', path.place_n)):
+        k = int(kop[point])
+        events.append(CycleEvent(t=float(tl.knot_t[k]), name=name, dwell_s=float(tl.depart_t[k] - tl.knot_t[k])))
+    events.sort(key=lambda e: e.t)
+    return CycleProfile(t=t, pos=pos, vel=vel, acc=acc, events=tuple(events))
+
+
+def profile_for_mechanism(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe: int,
+                          settings: prof.ProfileSettings) -> tuple[CrankProfile, dict[str, Any]]:
+    """Crank profile and verification of a given mechanism (e.g. the paper's Table 11)."""
+    th1, th5 = mechanism_angles(path, mech, branch_ab, branch_fe)
+    cp = fit_profile(path, mech, th1, th5, settings)
+    return cp, verify(path, mech, cp)
 
 
 def to_json(res: SynthesisResult) -> dict[str, Any]:

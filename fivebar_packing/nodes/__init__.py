@@ -1,0 +1,1 @@
+"""rclpy nodes: thin layers over fivebar_packing.core."""

@@ -1,0 +1,280 @@
+"""synthesis_node: holds the mechanism and its crank profile, and resynthesises on request.
+
+Topics (relative names; /fivebar by default):
+  mechanism            std_msgs/String, JSON of the mechanism, metrics, cycle time and packages
+                       per minute. Transient local, depth 1: late subscribers get the current one.
+  crank_profile        trajectory_msgs/JointTrajectory, the whole double cycle (see ros/convert).
+                       Transient local, depth 1.
+  synthesis/progress   std_msgs/String, "stage k/N" while a resynthesis runs. Reliable, depth 10.
+Service:
+  synthesis/resynthesize  std_srvs/Trigger: the full pipeline in a worker process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from ..core import cell
+from ..core.motion import JOINTS, LimitError
+from ..core.points import PointsError, load_points
+from ..ros import params as P
+from ..ros.convert import json_msg, profile_to_msg
+
+# Latched results: a late subscriber (the trajectory node after a restart, a monitor) must get
+# the current mechanism and profile at once, and only the newest one matters.
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+WORKER_TIMEOUT_S = 600.0
+
+
+def _share_config(name: str) -> Path:
+    here = Path(__file__).resolve().parents[2] / 'config' / name
+    if here.is_file():
+        return here
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory('fivebar_packing')) / 'config' / name
+
+
+@dataclass(frozen=True)
+class SynthesisParams:
+    """The node's parameters, read once after each accepted change."""
+
+    points_file: str
+    population: int
+    generations: int
+    seed: int
+    cycle_s: float | None
+    dwell_p_s: float
+    dwell_m_s: float
+    dwell_n_s: float
+    max_velocity: float
+    max_acceleration: float
+    max_jerk: float
+    state_dir: str
+    joint_names: tuple[str, ...]
+
+    def request(self) -> cell.CellRequest:
+        return cell.CellRequest(
+            points_file=self.points_file, population=self.population, generations=self.generations, seed=self.seed,
+            cycle_s=self.cycle_s, dwell_p_s=self.dwell_p_s, dwell_m_s=self.dwell_m_s, dwell_n_s=self.dwell_n_s,
+            max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk)
+
+
+class SynthesisNode(Node):
+    def __init__(self, **kwargs: Any):
+        super().__init__('synthesis_node', namespace='fivebar', **kwargs)
+        P.str_param(self, 'points_file', '', "desired path (.yaml or .csv); '' = the shipped Table 2")
+        P.int_param(self, 'population', 100, 4, 5000, 'NSGA-II population')
+        P.int_param(self, 'generations', 100, 1, 100000, 'NSGA-II generations per stage')
+        P.int_param(self, 'seed', 1, 0, 2**31 - 1, 'optimiser seed (runs repeat exactly)')
+        P.cycle_param(self, 12.0)
+        P.float_param(self, 'dwell_p_s', 0.3, 0.0, 10.0, 'crank stop at P for the grasp, s')
+        P.float_param(self, 'dwell_m_s', 0.2, 0.0, 10.0, 'crank stop at M for the release, s')
+        P.float_param(self, 'dwell_n_s', 0.2, 0.0, 10.0, 'crank stop at N for the release, s')
+        P.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
+        P.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
+        P.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
+        P.str_param(self, 'state_dir', str(Path.home() / '.fivebar_packing'), 'folder of the last good result')
+        P.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(lambda _: self._read_parameters())
+        self._read_parameters()
+
+        self._service_group = ReentrantCallbackGroup()
+        self._timer_group = MutuallyExclusiveCallbackGroup()
+        self.mechanism_pub = self.create_publisher(String, 'mechanism', LATCHED)
+        self.profile_pub = self.create_publisher(JointTrajectory, 'crank_profile', LATCHED)
+        self.progress_pub = self.create_publisher(String, 'synthesis/progress', 10)
+        self.create_service(Trigger, 'synthesis/resynthesize', self._resynthesize, callback_group=self._service_group)
+        self._lock = threading.Lock()
+        self._busy = False
+        self._ctx = mp.get_context('spawn')  # no fork of a process that runs DDS threads
+        self._queue: Any = None
+        self._outcome: tuple[str, Any] | None = None
+        self._done = threading.Event()
+        self.create_timer(0.1, self._poll_worker, callback_group=self._timer_group)
+
+        self.state = self._initial_state()
+        self._publish(self.state)
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
+        for p in changes:
+            try:
+                if p.name == 'cycle_s':
+                    P.parse_cycle(p.value)
+                elif p.name == 'points_file' and p.value:
+                    load_points(p.value)
+                elif p.name == 'state_dir' and not p.value:
+                    raise ValueError('state_dir must not be empty')
+            except (ValueError, PointsError) as exc:
+                return SetParametersResult(successful=False, reason=f'{p.name}: {exc}')
+        dwell = {p.name: p.value for p in changes if p.name.startswith('dwell_')}
+        current = self.params if hasattr(self, 'params') else None
+        if current is not None:
+            total = (2 * dwell.get('dwell_p_s', current.dwell_p_s) + dwell.get('dwell_m_s', current.dwell_m_s)
+                     + dwell.get('dwell_n_s', current.dwell_n_s))
+            cyc = current.cycle_s
+            for p in changes:
+                if p.name == 'cycle_s':
+                    cyc = P.parse_cycle(p.value)
+            if cyc is not None and total >= 0.8 * cyc:
+                return SetParametersResult(successful=False,
+                                           reason=f'dwells ({total:g} s) leave too little of the {cyc:g} s cycle')
+        return SetParametersResult(successful=True)
+
+    def _read_parameters(self) -> None:
+        v = P.values(self, ['points_file', 'population', 'generations', 'seed', 'cycle_s', 'dwell_p_s', 'dwell_m_s',
+                            'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk', 'state_dir', 'joint_names'])
+        v['cycle_s'] = P.parse_cycle(v['cycle_s'])
+        v['joint_names'] = tuple(v['joint_names'])
+        self.params = SynthesisParams(**v)
+
+    # -- state --------------------------------------------------------------------------------
+    def _initial_state(self) -> dict[str, Any]:
+        state_dir = Path(self.params.state_dir)
+        doc = cell.load_state(state_dir)
+        if doc is not None:
+            try:
+                cell.doc_profile(doc)
+                self.get_logger().info(f'loaded the last good result from {state_dir / "state.json"}')
+                return doc
+            except ValueError as exc:
+                self.get_logger().warning(f'{state_dir / "state.json"} unusable ({exc}); using the shipped mechanism')
+        doc = cell.paper_state(self.params.request(), _share_config('paper_mechanism.yaml'))
+        self.get_logger().info(f"no saved result in {state_dir}: using the paper's mechanism (Table 11), cycle "
+                               f"{doc['cycle_s']:.2f} s")
+        return doc
+
+    def _publish(self, doc: dict[str, Any]) -> None:
+        profile = cell.doc_profile(doc)
+        self.profile_pub.publish(profile_to_msg(profile, self.params.joint_names))
+        self.mechanism_pub.publish(json_msg({k: doc[k] for k in ('source', 'mechanism', 'cycle_s',
+                                                                 'packages_per_minute', 'metrics')}))
+        self._declare_mechanism(doc['mechanism'])
+
+    def _declare_mechanism(self, mech: dict[str, Any]) -> None:
+        """The mechanism as read-only parameters mechanism.<name> (redeclared on each result)."""
+        for k in cell.MECH_KEYS:
+            name = f'mechanism.{k}'
+            if self.has_parameter(name):
+                self.undeclare_parameter(name)
+            unit = 'rad' if k in ('alpha', 'beta') else 'mm'
+            P.float_param(self, name, float(mech[k]), -1e9, 1e9, f'{k} of the current mechanism, {unit}',
+                          read_only=True)
+
+    # -- resynthesis --------------------------------------------------------------------------
+    def _resynthesize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        with self._lock:
+            if self._busy:
+                response.success = False
+                response.message = 'busy: a resynthesis is already running'
+                return response
+            self._busy = True
+            self._done.clear()
+            self._outcome = None
+        req = self.params.request()
+        try:
+            req.path()  # a bad points file fails here, in one line
+            req.limits  # noqa: B018 - validates the limits
+        except (PointsError, ValueError) as exc:
+            with self._lock:
+                self._busy = False
+            response.success = False
+            response.message = f'resynthesis refused: {exc}'
+            return response
+        self.get_logger().info('resynthesis started in a worker process')
+        self._queue = self._ctx.Queue()
+        proc = self._ctx.Process(target=cell.worker_main, args=(req, self._queue), daemon=True)
+        proc.start()
+        self._proc = proc
+        finished = self._done.wait(WORKER_TIMEOUT_S)
+        with self._lock:
+            outcome = self._outcome
+        if not finished or outcome is None:
+            proc.terminate()
+            outcome = ('error', f'the worker gave no result within {WORKER_TIMEOUT_S:.0f} s')
+        proc.join(timeout=5.0)
+        kind, payload = outcome
+        try:
+            if kind != 'done':
+                raise RuntimeError(payload)
+            cell.doc_profile(payload)  # validates
+            cell.save_state(Path(self.params.state_dir), payload)
+            self.state = payload
+            self._publish(payload)
+            m = payload['mechanism']
+            met = payload['metrics']
+            response.success = True
+            response.message = (f"mechanism L1..L6 = {m['L1']:.1f}, {m['L2']:.1f}, {m['L3']:.1f}, {m['L4']:.1f}, "
+                                f"{m['L5']:.1f}, {m['L6']:.1f} mm (total {m['total_length']:.0f} mm); "
+                                f"RMSE {met['rmse_mm']:.3f} mm; cycle {payload['cycle_s']:.2f} s, "
+                                f"{payload['packages_per_minute']:.1f} packages/min")
+            self.get_logger().info(f'resynthesis done: {response.message}')
+        except (RuntimeError, ValueError, OSError, LimitError) as exc:
+            response.success = False
+            response.message = f'resynthesis failed, previous mechanism kept: {exc}'
+            self.get_logger().error(response.message)
+        finally:
+            with self._lock:
+                self._busy = False
+        return response
+
+    def _poll_worker(self) -> None:
+        q = self._queue
+        if q is None:
+            return
+        while True:
+            try:
+                item = q.get_nowait()
+            except queue.Empty:
+                return
+            except (OSError, ValueError, EOFError):
+                return
+            if item[0] == 'progress':
+                _, stage, k, n = item
+                text = f'{stage} {k}/{n}'
+                self.progress_pub.publish(String(data=text))
+                if k == n or k % 25 == 0:
+                    self.get_logger().info(f'resynthesis: {text}')
+            else:
+                with self._lock:
+                    self._outcome = item
+                self._queue = None
+                self._done.set()
+                return
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SynthesisNode()
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,250 @@
+"""trajectory_node: streams crank setpoints at the motor rate and sequences the pick/place cycle.
+
+Topics (relative; /fivebar by default):
+  joint_trajectory  out  trajectory_msgs/JointTrajectory at motor_rate_hz. header.stamp = time of
+                         points[0], the setpoint now; points[1:] the look-ahead, k periods on.
+                         QoS: reliable, keep-last 10, volatile. Reliable so that subscribers of
+                         either reliability match (tools with default QoS, the CAN bridge with
+                         best effort); keep-last so a slow subscriber never blocks the stream; the
+                         look-ahead covers a lost or late message.
+  cycle_event       out  std_msgs/String "pick:P", "place:M", "place:N" on arrival. Reliable, 10.
+  suction           out  std_msgs/Bool, true from the pick at P, false from the place at M/N.
+                         Transient local, depth 1 (late subscribers learn the current state).
+  cycle_state       out  std_msgs/String JSON at 5 Hz: state, cycles, packages placed, crate fill.
+  crank_profile     in   transient local, depth 1 (from synthesis_node).
+  joint_states      in   sensor_msgs/JointState feedback, used by start.
+Services: trajectory/start, trajectory/stop, trajectory/resume (std_srvs/Trigger).
+
+The stream runs on its own thread with a monotonic deadline clock, not a ROS timer, so that
+executor load does not reach the setpoint timing.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from ..core.cycle import CellSequencer, CrateConfig, Phase
+from ..core.motion import JOINTS, LimitError, ServoLimits
+from ..ros import params as P
+from ..ros.convert import MessageError, msg_to_profile, setpoints_to_msg
+
+STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@dataclass(frozen=True)
+class TrajectoryParams:
+    motor_rate_hz: int
+    lookahead_s: float
+    max_velocity: float
+    max_acceleration: float
+    max_jerk: float
+    crate_rows: int
+    crate_layers: int
+    auto_start: bool
+    joint_names: tuple[str, ...]
+
+    @property
+    def limits(self) -> ServoLimits:
+        return ServoLimits(self.max_velocity, self.max_acceleration, self.max_jerk)
+
+
+class TrajectoryNode(Node):
+    def __init__(self, **kwargs: Any):
+        super().__init__('trajectory_node', namespace='fivebar', **kwargs)
+        P.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'setpoint rate, Hz', read_only=True)
+        P.float_param(self, 'lookahead_s', 0.02, 0.0, 0.5, 'look-ahead carried in each message, s')
+        P.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
+        P.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
+        P.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
+        P.int_param(self, 'crate_rows', 2, 1, 100, 'package rows per crate column (Table 1: 2)')
+        P.int_param(self, 'crate_layers', 5, 1, 100, 'package layers per crate (Table 1: 5)')
+        P.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
+        P.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(lambda _: self._read_parameters())
+        self._read_parameters()
+
+        self._lock = threading.Lock()
+        self.seq = CellSequencer(self.params.limits, CrateConfig(self.params.crate_rows, self.params.crate_layers))
+        self._feedback: tuple[np.ndarray, np.ndarray] | None = None
+        self._t0 = time.monotonic()
+
+        self.traj_pub = self.create_publisher(JointTrajectory, 'joint_trajectory', STREAM_QOS)
+        self.event_pub = self.create_publisher(String, 'cycle_event', 10)
+        self.suction_pub = self.create_publisher(Bool, 'suction', LATCHED)
+        self.state_pub = self.create_publisher(String, 'cycle_state', 10)
+        group = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(JointTrajectory, 'crank_profile', self._on_profile, LATCHED, callback_group=group)
+        self.create_subscription(JointState, 'joint_states', self._on_feedback, 10, callback_group=group)
+        self.create_service(Trigger, 'trajectory/start', self._start, callback_group=group)
+        self.create_service(Trigger, 'trajectory/stop', self._stop, callback_group=group)
+        self.create_service(Trigger, 'trajectory/resume', self._resume, callback_group=group)
+        self.create_timer(0.2, self._publish_state, callback_group=MutuallyExclusiveCallbackGroup())
+        self._running = True
+        self._thread = threading.Thread(target=self._stream, name='setpoint-stream', daemon=True)
+        self._thread.start()
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
+        cur = self.params if hasattr(self, 'params') else None
+        if cur is None:
+            return SetParametersResult(successful=True)
+        new = {p.name: p.value for p in changes}
+        look = new.get('lookahead_s', cur.lookahead_s)
+        if look * cur.motor_rate_hz > 200:
+            return SetParametersResult(successful=False, reason=f'lookahead_s {look} s is over 200 periods')
+        return SetParametersResult(successful=True)
+
+    def _read_parameters(self) -> None:
+        v = P.values(self, ['motor_rate_hz', 'lookahead_s', 'max_velocity', 'max_acceleration', 'max_jerk',
+                            'crate_rows', 'crate_layers', 'auto_start', 'joint_names'])
+        v['joint_names'] = tuple(v['joint_names'])
+        self.params = TrajectoryParams(**v)
+        if hasattr(self, 'seq'):
+            with self._lock:
+                self.seq.limits = self.params.limits
+                self.seq.crate = CrateConfig(self.params.crate_rows, self.params.crate_layers)
+
+    # -- inputs -------------------------------------------------------------------------------
+    def now_s(self) -> float:
+        return time.monotonic() - self._t0
+
+    def _on_profile(self, msg: JointTrajectory) -> None:
+        try:
+            profile = msg_to_profile(msg, self.params.joint_names)
+            with self._lock:
+                self.seq.offer_profile(profile)
+                pending = self.seq.pending
+                start = self.params.auto_start and self.seq.phase == Phase.IDLE
+            self.get_logger().info(
+                f'crank profile of {profile.cycle_s:.2f} s ({len(msg.points)} points) '
+                + ('taken at the next cycle boundary at P' if pending else 'in force'))
+            if start:
+                self._do_start()
+        except (MessageError, LimitError) as exc:
+            self.get_logger().error(f'crank profile refused, the running one continues: {exc}')
+
+    def _on_feedback(self, msg: JointState) -> None:
+        try:
+            idx = [list(msg.name).index(n) for n in self.params.joint_names]
+            pos = np.array([msg.position[i] for i in idx])
+            vel = np.array([msg.velocity[i] for i in idx]) if len(msg.velocity) == len(msg.name) else np.zeros(2)
+        except (ValueError, IndexError):
+            return
+        if np.isfinite(pos).all() and np.isfinite(vel).all():
+            self._feedback = (pos, vel)
+
+    # -- services -----------------------------------------------------------------------------
+    def _do_start(self) -> str:
+        with self._lock:
+            fb = self._feedback
+            if fb is not None and self.seq.phase in (Phase.IDLE, Phase.HOLDING):
+                self.seq.start(self.now_s(), fb[0], fb[1])
+            else:
+                self.seq.start(self.now_s())
+            return self.seq.phase.value
+
+    def _start(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            response.message = f'state {self._do_start()}'
+            response.success = True
+        except LimitError as exc:
+            response.success = False
+            response.message = str(exc)
+        return response
+
+    def _stop(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            with self._lock:
+                self.seq.stop(self.now_s())
+                response.message = f'state {self.seq.phase.value}'
+            response.success = True
+        except LimitError as exc:
+            response.success = False
+            response.message = str(exc)
+        return response
+
+    def _resume(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        with self._lock:
+            response.success = self.seq.resume(self.now_s())
+            response.message = 'resumed with an empty crate' if response.success else 'not paused'
+        return response
+
+    def _publish_state(self) -> None:
+        with self._lock:
+            doc = self.seq.state()
+        self.state_pub.publish(String(data=json.dumps(doc)))
+
+    # -- the stream ---------------------------------------------------------------------------
+    def _stream(self) -> None:
+        period = 1.0 / self.params.motor_rate_hz
+        next_t = time.monotonic()
+        while self._running and rclpy.ok(context=self.context):
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -5 * period:
+                next_t = time.monotonic()  # fell far behind: resynchronise rather than burst
+            self._tick(period)
+
+    def _tick(self, period: float) -> None:
+        stamp = self.get_clock().now().to_msg()
+        t = self.now_s()
+        n_ahead = int(round(self.params.lookahead_s / period))
+        with self._lock:
+            events = self.seq.advance(t)
+            pos, vel, acc = self.seq.setpoints(t + period * np.arange(n_ahead + 1))
+        try:
+            self.traj_pub.publish(setpoints_to_msg(stamp, pos, vel, acc, period, self.params.joint_names))
+            for ev in events:
+                self.event_pub.publish(String(data=ev))
+                self.suction_pub.publish(Bool(data=ev.startswith('pick')))
+        except Exception as exc:  # a context shut down under the thread
+            if self._running:
+                self.get_logger().error(f'setpoint stream: {exc}')
+            self._running = False
+
+    def destroy_node(self) -> None:
+        self._running = False
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = TrajectoryNode()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()
