@@ -18,7 +18,11 @@ from fivebar_packing.core.pipeline import synthesize
 from fivebar_packing.core.points import default_points_file, load_points
 from fivebar_packing.core.profile import ProfileSettings
 from fivebar_packing.core.synthesis import (
-    Stage1Choice, Stage2Problem, SynthesisSettings, evaluate_stage1, run_nsga2,
+    Stage1Choice,
+    Stage2Problem,
+    SynthesisSettings,
+    evaluate_stage1,
+    run_nsga2,
 )
 
 

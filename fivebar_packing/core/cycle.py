@@ -9,7 +9,7 @@ It is ROS-free and deterministic: time is passed in, never read.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -33,7 +33,7 @@ class CrateConfig:
         return 2 * self.rows * self.layers
 
 
-class Phase(str, Enum):
+class Phase(StrEnum):
     IDLE = 'idle'  # no profile yet, or never started: holding
     STARTING = 'starting'  # jerk-limited move to the cycle start
     CYCLING = 'cycling'

@@ -42,7 +42,10 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
     """The same path, retimed as fast as the limits allow (dwells kept). Raises LimitError."""
     events = sorted(profile.events, key=lambda e: e.t)
     spans = _stretch_bounds(profile)
-    acc_limit = limits.max_acceleration
+    # toppra meets its constraints at its grid points; between them, and in jerk, the result can
+    # overshoot. So plan a little inside the limits and tighten where the check finds a peak.
+    vel_limit = SAFETY * limits.max_velocity
+    acc_limit = SAFETY * limits.max_acceleration
     for _ in range(max_rounds):
         pieces = []
         for t0, t1 in spans:
@@ -53,9 +56,8 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
             keep = np.concatenate([[True], np.diff(arc) > 1e-9])
             path = ta.SplineInterpolator(arc[keep], wp[keep])
-            # 2 % below the limits: toppra meets them only to its grid's accuracy.
-            vlim = np.array([[-1.0, 1.0]] * 2) * SAFETY * limits.max_velocity
-            alim = np.array([[-1.0, 1.0]] * 2) * SAFETY * acc_limit
+            vlim = np.array([[-1.0, 1.0]] * 2) * vel_limit
+            alim = np.array([[-1.0, 1.0]] * 2) * acc_limit
             inst = talgo.TOPPRA([tcon.JointVelocityConstraint(vlim), tcon.JointAccelerationConstraint(alim)], path,
                                 parametrizer='ParametrizeConstAccel')
             traj = inst.compute_trajectory(0.0, 0.0)
@@ -75,31 +77,38 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
         for ev, piece in zip(events, [*pieces, None][:len(events)], strict=True):
             new_events.append(CycleEvent(t=clock, name=ev.name, dwell_s=ev.dwell_s))
             stop_pos = profile.sample(ev.t)[0][:, 0]
-            m = (t >= clock) & (t < clock + ev.dwell_s)
-            pos[:, m] = stop_pos[:, None]
-            fill |= m
+            in_dwell = (t >= clock) & (t < clock + ev.dwell_s)
+            pos[:, in_dwell] = stop_pos[:, None]
+            fill |= in_dwell
             clock += ev.dwell_s
             if piece is None:
                 continue
             d = float(piece.duration)
-            m = (t >= clock) & (t <= clock + d) & ~fill
-            tt = np.clip(t[m] - clock, 0.0, d)
-            pos[:, m] = piece(tt).T
-            vel[:, m] = piece(tt, 1).T
-            acc[:, m] = piece(tt, 2).T
-            fill |= m
+            moving_now = (t >= clock) & (t <= clock + d) & ~fill
+            tt = np.clip(t[moving_now] - clock, 0.0, d)
+            pos[:, moving_now] = piece(tt).T
+            vel[:, moving_now] = piece(tt, 1).T
+            acc[:, moving_now] = piece(tt, 2).T
+            fill |= moving_now
             clock += d
         # The closing sample is the start one cycle on.
         pos[:, -1] = pos[:, 0] + profile.winding
         vel[:, -1] = vel[:, 0]
         acc[:, -1] = acc[:, 0]
         out = CycleProfile(t=t, pos=pos, vel=vel, acc=acc, events=tuple(new_events))
+        vel_peak = np.abs(vel).max()
+        acc_peak = np.abs(acc).max()
         jerk = np.abs(np.diff(acc, axis=1) / np.diff(t)).max()
-        if jerk <= limits.max_jerk:
+        if vel_peak <= limits.max_velocity and acc_peak <= limits.max_acceleration and jerk <= limits.max_jerk:
             return out
-        acc_limit *= max(0.3, 0.9 * np.sqrt(limits.max_jerk / jerk))
-    raise LimitError(f'time scaling: jerk stays above {limits.max_jerk:g} rad/s^3 even at an acceleration '
-                     f'limit of {acc_limit:.3g} rad/s^2')
+        if vel_peak > limits.max_velocity:
+            vel_limit *= SAFETY * limits.max_velocity / vel_peak
+        if acc_peak > limits.max_acceleration:
+            acc_limit *= SAFETY * limits.max_acceleration / acc_peak
+        if jerk > limits.max_jerk:
+            acc_limit *= max(0.3, 0.9 * np.sqrt(limits.max_jerk / jerk))
+    raise LimitError(f'time scaling: no timing within the limits after {max_rounds} rounds (last peaks: '
+                     f'{vel_peak:.3g} rad/s, {acc_peak:.3g} rad/s^2, {jerk:.3g} rad/s^3)')
 
 
 def packages_per_minute(profile: CycleProfile) -> float:

@@ -15,11 +15,12 @@ from __future__ import annotations
 import multiprocessing as mp
 import queue
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import rclpy
+from rclpy.parameter import Parameter
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
@@ -32,7 +33,7 @@ from trajectory_msgs.msg import JointTrajectory
 from ..core import cell
 from ..core.motion import JOINTS, LimitError
 from ..core.points import PointsError, load_points
-from ..ros import params as P
+from ..ros import params as prm
 from ..ros.convert import json_msg, profile_to_msg
 
 # Latched results: a late subscriber (the trajectory node after a restart, a monitor) must get
@@ -78,19 +79,19 @@ class SynthesisParams:
 class SynthesisNode(Node):
     def __init__(self, **kwargs: Any):
         super().__init__('synthesis_node', namespace='fivebar', **kwargs)
-        P.str_param(self, 'points_file', '', "desired path (.yaml or .csv); '' = the shipped Table 2")
-        P.int_param(self, 'population', 100, 4, 5000, 'NSGA-II population')
-        P.int_param(self, 'generations', 100, 1, 100000, 'NSGA-II generations per stage')
-        P.int_param(self, 'seed', 1, 0, 2**31 - 1, 'optimiser seed (runs repeat exactly)')
-        P.cycle_param(self, 12.0)
-        P.float_param(self, 'dwell_p_s', 0.3, 0.0, 10.0, 'crank stop at P for the grasp, s')
-        P.float_param(self, 'dwell_m_s', 0.2, 0.0, 10.0, 'crank stop at M for the release, s')
-        P.float_param(self, 'dwell_n_s', 0.2, 0.0, 10.0, 'crank stop at N for the release, s')
-        P.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
-        P.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
-        P.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
-        P.str_param(self, 'state_dir', str(Path.home() / '.fivebar_packing'), 'folder of the last good result')
-        P.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
+        prm.str_param(self, 'points_file', '', "desired path (.yaml or .csv); '' = the shipped Table 2")
+        prm.int_param(self, 'population', 100, 4, 5000, 'NSGA-II population')
+        prm.int_param(self, 'generations', 100, 1, 100000, 'NSGA-II generations per stage')
+        prm.int_param(self, 'seed', 1, 0, 2**31 - 1, 'optimiser seed (runs repeat exactly)')
+        prm.cycle_param(self, 12.0)
+        prm.float_param(self, 'dwell_p_s', 0.3, 0.0, 10.0, 'crank stop at P for the grasp, s')
+        prm.float_param(self, 'dwell_m_s', 0.2, 0.0, 10.0, 'crank stop at M for the release, s')
+        prm.float_param(self, 'dwell_n_s', 0.2, 0.0, 10.0, 'crank stop at N for the release, s')
+        prm.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
+        prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
+        prm.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
+        prm.str_param(self, 'state_dir', str(Path.home() / '.fivebar_packing'), 'folder of the last good result')
+        prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._read_parameters())
         self._read_parameters()
@@ -115,9 +116,11 @@ class SynthesisNode(Node):
     # -- parameters ---------------------------------------------------------------------------
     def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
         for p in changes:
+            if p.name.startswith('mechanism.') and not getattr(self, '_updating_mechanism', False):
+                return SetParametersResult(successful=False, reason=f'{p.name} is read-only: set by resynthesis')
             try:
                 if p.name == 'cycle_s':
-                    P.parse_cycle(p.value)
+                    prm.parse_cycle(p.value)
                 elif p.name == 'points_file' and p.value:
                     load_points(p.value)
                 elif p.name == 'state_dir' and not p.value:
@@ -132,16 +135,16 @@ class SynthesisNode(Node):
             cyc = current.cycle_s
             for p in changes:
                 if p.name == 'cycle_s':
-                    cyc = P.parse_cycle(p.value)
+                    cyc = prm.parse_cycle(p.value)
             if cyc is not None and total >= 0.8 * cyc:
                 return SetParametersResult(successful=False,
                                            reason=f'dwells ({total:g} s) leave too little of the {cyc:g} s cycle')
         return SetParametersResult(successful=True)
 
     def _read_parameters(self) -> None:
-        v = P.values(self, ['points_file', 'population', 'generations', 'seed', 'cycle_s', 'dwell_p_s', 'dwell_m_s',
+        v = prm.values(self, ['points_file', 'population', 'generations', 'seed', 'cycle_s', 'dwell_p_s', 'dwell_m_s',
                             'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk', 'state_dir', 'joint_names'])
-        v['cycle_s'] = P.parse_cycle(v['cycle_s'])
+        v['cycle_s'] = prm.parse_cycle(v['cycle_s'])
         v['joint_names'] = tuple(v['joint_names'])
         self.params = SynthesisParams(**v)
 
@@ -156,7 +159,14 @@ class SynthesisNode(Node):
                 return doc
             except ValueError as exc:
                 self.get_logger().warning(f'{state_dir / "state.json"} unusable ({exc}); using the shipped mechanism')
-        doc = cell.paper_state(self.params.request(), _share_config('paper_mechanism.yaml'))
+        req = self.params.request()
+        try:
+            doc = cell.paper_state(req, _share_config('paper_mechanism.yaml'))
+        except LimitError as exc:
+            # Come up anyway: at the fastest timing within the limits, and say so.
+            self.get_logger().error(f'cycle_s {req.cycle_s} s breaks the servo limits ({exc}); '
+                                    'timing the start profile as cycle_s: auto instead')
+            doc = cell.paper_state(replace(req, cycle_s=None), _share_config('paper_mechanism.yaml'))
         self.get_logger().info(f"no saved result in {state_dir}: using the paper's mechanism (Table 11), cycle "
                                f"{doc['cycle_s']:.2f} s")
         return doc
@@ -169,14 +179,24 @@ class SynthesisNode(Node):
         self._declare_mechanism(doc['mechanism'])
 
     def _declare_mechanism(self, mech: dict[str, Any]) -> None:
-        """The mechanism as read-only parameters mechanism.<name> (redeclared on each result)."""
-        for k in cell.MECH_KEYS:
-            name = f'mechanism.{k}'
-            if self.has_parameter(name):
-                self.undeclare_parameter(name)
-            unit = 'rad' if k in ('alpha', 'beta') else 'mm'
-            P.float_param(self, name, float(mech[k]), -1e9, 1e9, f'{k} of the current mechanism, {unit}',
-                          read_only=True)
+        """The mechanism as parameters mechanism.<name>, read-only from outside.
+
+        rclpy can neither set nor undeclare a parameter declared read_only, so these are
+        declared writable and the on-set callback refuses every change that does not come from
+        here (self._updating_mechanism).
+        """
+        self._updating_mechanism = True
+        try:
+            for k in cell.MECH_KEYS:
+                name = f'mechanism.{k}'
+                if self.has_parameter(name):
+                    self.set_parameters([Parameter(name, value=float(mech[k]))])
+                else:
+                    unit = 'rad' if k in ('alpha', 'beta') else 'mm'
+                    prm.float_param(self, name, float(mech[k]), -1e9, 1e9,
+                                    f'{k} of the current mechanism, {unit} (read-only: set by resynthesis)')
+        finally:
+            self._updating_mechanism = False
 
     # -- resynthesis --------------------------------------------------------------------------
     def _resynthesize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:

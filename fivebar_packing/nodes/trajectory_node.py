@@ -33,6 +33,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.time import Time as RosTime
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
@@ -41,7 +42,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..core.cycle import CellSequencer, CrateConfig, Phase
 from ..core.motion import JOINTS, LimitError, ServoLimits
-from ..ros import params as P
+from ..ros import params as prm
 from ..ros.convert import MessageError, msg_to_profile, setpoints_to_msg
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -69,15 +70,15 @@ class TrajectoryParams:
 class TrajectoryNode(Node):
     def __init__(self, **kwargs: Any):
         super().__init__('trajectory_node', namespace='fivebar', **kwargs)
-        P.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'setpoint rate, Hz', read_only=True)
-        P.float_param(self, 'lookahead_s', 0.02, 0.0, 0.5, 'look-ahead carried in each message, s')
-        P.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
-        P.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
-        P.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
-        P.int_param(self, 'crate_rows', 2, 1, 100, 'package rows per crate column (Table 1: 2)')
-        P.int_param(self, 'crate_layers', 5, 1, 100, 'package layers per crate (Table 1: 5)')
-        P.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
-        P.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
+        prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'setpoint rate, Hz', read_only=True)
+        prm.float_param(self, 'lookahead_s', 0.02, 0.0, 0.5, 'look-ahead carried in each message, s')
+        prm.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
+        prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
+        prm.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
+        prm.int_param(self, 'crate_rows', 2, 1, 100, 'package rows per crate column (Table 1: 2)')
+        prm.int_param(self, 'crate_layers', 5, 1, 100, 'package layers per crate (Table 1: 5)')
+        prm.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
+        prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._read_parameters())
         self._read_parameters()
@@ -85,7 +86,10 @@ class TrajectoryNode(Node):
         self._lock = threading.Lock()
         self.seq = CellSequencer(self.params.limits, CrateConfig(self.params.crate_rows, self.params.crate_layers))
         self._feedback: tuple[np.ndarray, np.ndarray] | None = None
+        # One clock for setpoints and stamps: the monotonic deadline clock, mapped once to ROS
+        # time, so header.stamp is exactly the time the setpoint was computed for.
         self._t0 = time.monotonic()
+        self._ros_t0_ns = self.get_clock().now().nanoseconds
 
         self.traj_pub = self.create_publisher(JointTrajectory, 'joint_trajectory', STREAM_QOS)
         self.event_pub = self.create_publisher(String, 'cycle_event', 10)
@@ -114,7 +118,7 @@ class TrajectoryNode(Node):
         return SetParametersResult(successful=True)
 
     def _read_parameters(self) -> None:
-        v = P.values(self, ['motor_rate_hz', 'lookahead_s', 'max_velocity', 'max_acceleration', 'max_jerk',
+        v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'max_velocity', 'max_acceleration', 'max_jerk',
                             'crate_rows', 'crate_layers', 'auto_start', 'joint_names'])
         v['joint_names'] = tuple(v['joint_names'])
         self.params = TrajectoryParams(**v)
@@ -204,12 +208,12 @@ class TrajectoryNode(Node):
                 time.sleep(delay)
             elif delay < -5 * period:
                 next_t = time.monotonic()  # fell far behind: resynchronise rather than burst
-            self._tick(period)
+            self._tick(next_t - self._t0, period)
 
-    def _tick(self, period: float) -> None:
-        stamp = self.get_clock().now().to_msg()
-        t = self.now_s()
-        n_ahead = int(round(self.params.lookahead_s / period))
+    def _tick(self, t: float, period: float) -> None:
+        """Publish the setpoint for time t (s on the deadline clock) and its look-ahead."""
+        stamp = RosTime(nanoseconds=self._ros_t0_ns + round(t * 1e9)).to_msg()
+        n_ahead = round(self.params.lookahead_s / period)
         with self._lock:
             events = self.seq.advance(t)
             pos, vel, acc = self.seq.setpoints(t + period * np.arange(n_ahead + 1))

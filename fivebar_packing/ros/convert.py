@@ -25,7 +25,7 @@ from ..core.motion import EVENT_CODES, EVENT_NAMES, JOINTS, CycleEvent, CyclePro
 
 
 def duration(t: float) -> Duration:
-    ns = int(round(t * 1e9))
+    ns = round(t * 1e9)
     return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
@@ -88,7 +88,7 @@ def msg_to_profile(msg: JointTrajectory, joint_names: tuple[str, ...] = JOINTS) 
     events = []
     for p in msg.points:
         if len(p.effort) == 2:
-            code = int(round(p.effort[0]))
+            code = round(p.effort[0])
             if code not in EVENT_NAMES:
                 raise MessageError(f'unknown cycle event code {p.effort[0]}')
             events.append(CycleEvent(t=seconds(p.time_from_start), name=EVENT_NAMES[code], dwell_s=float(p.effort[1])))

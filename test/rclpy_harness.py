@@ -1,0 +1,71 @@
+"""In-process rclpy test harness: a context, a spinning executor, and waiting for conditions."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+
+
+class Harness:
+    """Nodes under test and probe nodes, spun by one MultiThreadedExecutor on a thread."""
+
+    def __init__(self) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.nodes: list[Node] = []
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # the context went down under us
+                if self.context.ok():
+                    raise
+                return
+
+    def add(self, node: Node) -> Node:
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def probe(self, name: str = 'probe', namespace: str = '') -> Node:
+        return self.add(rclpy.create_node(name, namespace=namespace, context=self.context))
+
+    def call(self, node: Node, srv_type: Any, name: str, request: Any = None, timeout: float = 120.0) -> Any:
+        client = node.create_client(srv_type, name)
+        assert client.wait_for_service(timeout_sec=10.0), f'service {name} not available'
+        future = client.call_async(request if request is not None else srv_type.Request())
+        wait_for(future.done, timeout, f'no answer from {name}')
+        return future.result()
+
+    def call_async(self, node: Node, srv_type: Any, name: str) -> Any:
+        client = node.create_client(srv_type, name)
+        assert client.wait_for_service(timeout_sec=10.0), f'service {name} not available'
+        return client.call_async(srv_type.Request())
+
+    def close(self) -> None:
+        for n in reversed(self.nodes):
+            self.executor.remove_node(n)
+            n.destroy_node()
+        rclpy.shutdown(context=self.context)
+        self._thread.join(timeout=5.0)
+
+
+def wait_for(cond: Callable[[], Any], timeout: float, what: str) -> Any:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f'timed out after {timeout} s: {what}')

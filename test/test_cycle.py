@@ -1,0 +1,115 @@
+"""The cycle sequencer: order of events, counters, crate pause, profile swap, stop; all within limits."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fivebar_packing.core.cell import CellRequest, doc_profile, paper_state
+from fivebar_packing.core.cycle import CellSequencer, CrateConfig, Phase
+from fivebar_packing.core.motion import LimitError, ServoLimits, finite_difference_peaks
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+LIMITS = ServoLimits()
+DT = 0.002  # the motor period at 500 Hz
+
+
+@pytest.fixture(scope='module')
+def profile():
+    return doc_profile(paper_state(CellRequest(), CONFIG / 'paper_mechanism.yaml'))
+
+
+@pytest.fixture(scope='module')
+def faster_profile():
+    return doc_profile(paper_state(CellRequest(cycle_s=10.0), CONFIG / 'paper_mechanism.yaml'))
+
+
+def run(seq, t0, t1, dt=DT):
+    ts, pos, events = [], [], []
+    for t in np.arange(t0, t1, dt):
+        events += [(t, e) for e in seq.advance(t)]
+        ts.append(t)
+        pos.append(seq.setpoint(t).pos)
+    return np.array(ts), np.array(pos).T, events
+
+
+def assert_within_limits(ts, pos, limits=LIMITS):
+    vmax, amax, _ = finite_difference_peaks(ts, pos)
+    # Finite differences of sampled setpoints: a hair of slack for the sampling.
+    assert (vmax <= limits.max_velocity * 1.01).all(), vmax
+    assert (amax <= limits.max_acceleration * 1.05).all(), amax
+
+
+def test_cycle_order_counts_and_limits(profile):
+    seq = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10), initial=np.array([0.3, -1.0]))
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    assert seq.phase == Phase.STARTING
+    ts, pos, events = run(seq, 0.0, 2 * profile.cycle_s + 6.0)
+    names = [e for _, e in events]
+    assert names[:8] == ['pick:P', 'place:M', 'pick:P', 'place:N'] * 2
+    for i, name in enumerate(names):
+        if name.startswith('place'):
+            assert names[i - 1] == 'pick:P'
+    assert seq.cycles == 2 and seq.packages == names.count('place:M') + names.count('place:N')
+    assert_within_limits(ts, pos)
+
+
+def test_events_arrive_with_the_cranks_at_rest(profile):
+    seq = CellSequencer(LIMITS, CrateConfig())
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    for t in np.arange(0.0, profile.cycle_s + 3.0, DT):
+        for _ in seq.advance(t):
+            np.testing.assert_allclose(seq.setpoint(t + 0.01).vel, 0.0, atol=1e-6)
+
+
+def test_full_crate_pauses_at_p_until_resumed(profile):
+    seq = CellSequencer(LIMITS, CrateConfig(rows=1, layers=1))  # 2 packages per crate
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    ts, pos, _ = run(seq, 0.0, 2.5 * profile.cycle_s)
+    assert seq.phase == Phase.PAUSED and seq.crate_full and seq.packages == 2
+    held = seq.setpoint(ts[-1]).pos
+    ts2, pos2, events = run(seq, ts[-1] + DT, ts[-1] + 1.0)
+    np.testing.assert_allclose(pos2, held[:, None] * np.ones((1, pos2.shape[1])))
+    assert events == []
+    assert seq.resume(ts2[-1])
+    ts3, pos3, events = run(seq, ts2[-1] + DT, ts2[-1] + 5.0)
+    assert [e for _, e in events][:2] == ['pick:P', 'place:M']
+    assert_within_limits(np.concatenate([ts, ts2, ts3]), np.concatenate([pos, pos2, pos3], axis=1))
+
+
+def test_new_profile_taken_only_at_the_boundary(profile, faster_profile):
+    seq = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10))
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    ts, pos, _ = run(seq, 0.0, 4.0)
+    seq.offer_profile(faster_profile)
+    assert seq.pending and seq.profile is profile
+    ts2, pos2, _ = run(seq, 4.0 + DT, 3 * profile.cycle_s)
+    assert not seq.pending and seq.profile is faster_profile
+    assert_within_limits(np.concatenate([ts, ts2]), np.concatenate([pos, pos2], axis=1))
+
+
+def test_stop_comes_to_rest_within_limits_and_holds(profile):
+    seq = CellSequencer(LIMITS, CrateConfig())
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    ts, pos, _ = run(seq, 0.0, 4.3)
+    seq.stop(ts[-1])
+    assert seq.phase == Phase.STOPPING
+    ts2, pos2, _ = run(seq, 4.3 + DT, 6.0)
+    assert seq.phase == Phase.HOLDING
+    np.testing.assert_allclose(seq.setpoint(6.0).vel, 0.0, atol=1e-9)
+    assert np.ptp(pos2[:, -100:], axis=1).max() < 1e-12
+    assert_within_limits(np.concatenate([ts, ts2]), np.concatenate([pos, pos2], axis=1))
+
+
+def test_profile_over_the_limits_is_refused_and_the_running_one_stays(profile):
+    seq = CellSequencer(ServoLimits(max_velocity=1.0), CrateConfig())
+    with pytest.raises(LimitError, match='velocity'):
+        seq.offer_profile(profile)
+    assert seq.profile is None
+    with pytest.raises(LimitError, match='no crank profile'):
+        seq.start(0.0)

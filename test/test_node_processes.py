@@ -1,0 +1,105 @@
+"""The nodes as their own processes, checked by an outside rclpy client (issue 3's done list)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+BIN = Path(sys.executable).parent
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@pytest.fixture
+def cell(tmp_path):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    procs = [
+        subprocess.Popen([str(BIN / 'synthesis_node'), '--ros-args', '-p', f'state_dir:={tmp_path / "state"}'],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True),
+        subprocess.Popen([str(BIN / 'trajectory_node')], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True),
+    ]
+    old = os.environ.get('ROS_DOMAIN_ID')
+    os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('outside_client', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        yield node, ex
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        if old is not None:
+            os.environ['ROS_DOMAIN_ID'] = old
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def spin_until(ex, cond, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not cond():
+        ex.spin_once(timeout_sec=0.01)
+    return cond()
+
+
+@pytest.mark.slow
+def test_stream_rate_cycle_and_resynthesis_from_outside(cell):
+    node, ex = cell
+    arrivals = []
+    events = []
+    node.create_subscription(JointTrajectory, '/fivebar/joint_trajectory', lambda m: arrivals.append(time.monotonic()),
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(String, '/fivebar/cycle_event', lambda m: events.append(m.data), 10)
+    assert spin_until(ex, lambda: len(arrivals) > 200, 30.0), 'no setpoint stream'
+    spin_until(ex, lambda: False, 3.0)  # let start-up (discovery, the start profile) settle
+    # 1. 5 s at 500 Hz: at least 99 % of the messages, p99 of the inter-arrival <= 1.5 periods.
+    start = len(arrivals)
+    t_end = time.monotonic() + 5.0
+    spin_until(ex, lambda: time.monotonic() >= t_end, 6.0)
+    window = np.array(arrivals[start:])
+    assert window.size >= 0.99 * 2500, window.size
+    gaps = np.diff(window)
+    assert np.percentile(gaps, 99) <= 1.5 * 0.002, np.percentile(gaps, 99)
+    # 2. Over 15 s the cycle events repeat pick -> place:M -> pick -> place:N.
+    spin_until(ex, lambda: False, 10.5)
+    seen = [e for e in events]
+    assert 'place:M' in seen and 'place:N' in seen, seen
+    for i, e in enumerate(seen):
+        if e.startswith('place') and i > 0:
+            assert seen[i - 1] == 'pick:P', seen
+    places = [e for e in seen if e.startswith('place')]
+    assert all(a != b for a, b in zip(places, places[1:], strict=False)), places  # M and N alternate
+    # 3. resynthesize succeeds within 60 s; a late subscriber gets the new profile.
+    client = node.create_client(Trigger, '/fivebar/synthesis/resynthesize')
+    assert client.wait_for_service(timeout_sec=10.0)
+    t0 = time.monotonic()
+    fut = client.call_async(Trigger.Request())
+    assert spin_until(ex, fut.done, 60.0), 'resynthesize took over 60 s'
+    assert fut.result().success, fut.result().message
+    assert time.monotonic() - t0 < 60.0
+    late = []
+    node.create_subscription(JointTrajectory, '/fivebar/crank_profile', late.append, LATCHED)
+    mech = []
+    node.create_subscription(String, '/fivebar/mechanism', mech.append, LATCHED)
+    assert spin_until(ex, lambda: late and mech, 10.0)
+    assert len(late[-1].points) >= 720
+    assert json.loads(mech[-1].data)['source'] == 'synthesis'
