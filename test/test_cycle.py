@@ -97,7 +97,8 @@ def test_stop_comes_to_rest_within_limits_and_holds(profile):
     seq.offer_profile(profile)
     seq.start(0.0)
     ts, pos, _ = run(seq, 0.0, 4.3)
-    seq.stop(ts[-1])
+    assert seq.last_time == ts[-1]  # commands take effect at the newest setpoint given out
+    seq.stop(seq.last_time)
     assert seq.phase == Phase.STOPPING
     ts2, pos2, _ = run(seq, 4.3 + DT, 6.0)
     assert seq.phase == Phase.HOLDING

@@ -7,7 +7,13 @@ import pytest
 
 from fivebar_packing.core.cell import CellRequest, doc_profile, paper_state
 from fivebar_packing.core.motion import (
-    CycleProfile, LimitError, ServoLimits, check_profile, finite_difference_peaks, move_to, stop_from,
+    CycleProfile,
+    LimitError,
+    ServoLimits,
+    check_profile,
+    finite_difference_peaks,
+    move_to,
+    stop_from,
 )
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
@@ -19,7 +25,7 @@ def profile() -> CycleProfile:
 
 
 def test_sample_hits_the_samples_and_wraps_with_the_winding(profile):
-    p, v, a = profile.sample(profile.t[:50])
+    p, v, _ = profile.sample(profile.t[:50])
     np.testing.assert_allclose(p, profile.pos[:, :50], atol=1e-12)
     np.testing.assert_allclose(v, profile.vel[:, :50], atol=1e-12)
     p2, v2, _ = profile.sample(profile.t[:50] + 3 * profile.cycle_s)
@@ -43,7 +49,7 @@ def test_events_are_the_cycle_in_order(profile):
 
 def test_check_profile_names_joint_and_limit(profile):
     check_profile(profile, ServoLimits())
-    with pytest.raises(LimitError, match='crank_(ab|fe) velocity .* exceeds the limit 1 rad/s'):
+    with pytest.raises(LimitError, match=r'crank_(ab|fe) velocity .* exceeds the limit 1 rad/s'):
         check_profile(profile, ServoLimits(max_velocity=1.0))
     with pytest.raises(LimitError, match='acceleration'):
         check_profile(profile, ServoLimits(max_acceleration=2.0))

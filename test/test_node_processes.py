@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,7 @@ def test_stream_rate_cycle_and_resynthesis_from_outside(cell):
     t_end = time.monotonic() + 5.0
     spin_until(ex, lambda: time.monotonic() >= t_end, 6.0)
     window = np.array(arrivals[start:])
+    print(f"stream: {window.size} messages in 5 s, p99 gap {np.percentile(np.diff(window), 99) * 1e3:.2f} ms")
     assert window.size >= 0.99 * 2500, window.size
     gaps = np.diff(window)
     assert np.percentile(gaps, 99) <= 1.5 * 0.002, np.percentile(gaps, 99)
@@ -87,7 +89,7 @@ def test_stream_rate_cycle_and_resynthesis_from_outside(cell):
         if e.startswith('place') and i > 0:
             assert seen[i - 1] == 'pick:P', seen
     places = [e for e in seen if e.startswith('place')]
-    assert all(a != b for a, b in zip(places, places[1:], strict=False)), places  # M and N alternate
+    assert all(a != b for a, b in pairwise(places)), places  # M and N alternate
     # 3. resynthesize succeeds within 60 s; a late subscriber gets the new profile.
     client = node.create_client(Trigger, '/fivebar/synthesis/resynthesize')
     assert client.wait_for_service(timeout_sec=10.0)

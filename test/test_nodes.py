@@ -127,7 +127,8 @@ def test_stream_cycle_events_and_stop_within_limits(harness, tmp_path):
         Parameter('motor_rate_hz', value=100), Parameter('lookahead_s', value=0.1)]))
     stream = _stream_probe(harness)
     events = _latest(harness, '/fivebar/cycle_event', String, qos=10)
-    suction = _latest(harness, '/fivebar/suction', Bool, qos=QoSProfile(depth=20, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    suction = _latest(harness, '/fivebar/suction', Bool,
+                      qos=QoSProfile(depth=20, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     states = _latest(harness, '/fivebar/cycle_state', String, qos=10)
     wait_for(lambda: len(events) >= 4, 30.0, 'four cycle events')
     names = [e.data for e in events]

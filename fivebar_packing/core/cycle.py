@@ -96,6 +96,11 @@ class CellSequencer:
     def pending(self) -> bool:
         return self._pending is not None
 
+    @property
+    def last_time(self) -> float | None:
+        """Time of the last advance (the newest setpoint given out), None before the first."""
+        return self._last_t
+
     def start(self, now: float, pos: np.ndarray | None = None, vel: np.ndarray | None = None) -> None:
         """Move (jerk-limited) from the present state, or from feedback pos/vel, to the cycle start."""
         if self.profile is None:

@@ -33,8 +33,8 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.time import Time as RosTime
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time as RosTime
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from std_srvs.srv import Trigger
@@ -131,6 +131,16 @@ class TrajectoryNode(Node):
     def now_s(self) -> float:
         return time.monotonic() - self._t0
 
+    def _command_time(self) -> float:
+        """When a start/stop/resume takes effect: at the newest setpoint already streamed.
+
+        The stream thread may run a few periods behind the wall clock under load; planning a
+        stop from the wall-clock time would jump from the last streamed setpoint to a state the
+        drives never saw. Call with the lock held.
+        """
+        last = self.seq.last_time
+        return self.now_s() if last is None else last
+
     def _on_profile(self, msg: JointTrajectory) -> None:
         try:
             profile = msg_to_profile(msg, self.params.joint_names)
@@ -161,9 +171,9 @@ class TrajectoryNode(Node):
         with self._lock:
             fb = self._feedback
             if fb is not None and self.seq.phase in (Phase.IDLE, Phase.HOLDING):
-                self.seq.start(self.now_s(), fb[0], fb[1])
+                self.seq.start(self._command_time(), fb[0], fb[1])
             else:
-                self.seq.start(self.now_s())
+                self.seq.start(self._command_time())
             return self.seq.phase.value
 
     def _start(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -178,7 +188,7 @@ class TrajectoryNode(Node):
     def _stop(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         try:
             with self._lock:
-                self.seq.stop(self.now_s())
+                self.seq.stop(self._command_time())
                 response.message = f'state {self.seq.phase.value}'
             response.success = True
         except LimitError as exc:
@@ -188,7 +198,7 @@ class TrajectoryNode(Node):
 
     def _resume(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self._lock:
-            response.success = self.seq.resume(self.now_s())
+            response.success = self.seq.resume(self._command_time())
             response.message = 'resumed with an empty crate' if response.success else 'not paused'
         return response
 
