@@ -29,6 +29,7 @@ setup(
             'fivebar-synth = fivebar_packing.cli.synth:main',
             'synthesis_node = fivebar_packing.nodes.synthesis_node:main',
             'trajectory_node = fivebar_packing.nodes.trajectory_node:main',
+            'can_bridge_node = fivebar_packing.nodes.can_bridge_node:main',
         ],
     },
 )

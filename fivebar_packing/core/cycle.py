@@ -124,6 +124,13 @@ class CellSequencer:
         self._seg = _Segment(t0=now, kind='move', move=mv, then='hold')
         self.phase = Phase.STOPPING
 
+    def hold_at(self, now: float, pos: np.ndarray) -> None:
+        """Hold at pos from now on, without a move: the drives were stopped by something else
+        (a fault on the bus), and pos is where they are."""
+        self._seg = _Segment(t0=now, kind='hold', hold=np.asarray(pos, dtype=float).copy())
+        if self.phase != Phase.IDLE:
+            self.phase = Phase.HOLDING
+
     def resume(self, now: float) -> bool:
         """After a full crate: a new crate is in place; continue cycling. False if not paused."""
         if self.phase != Phase.PAUSED:

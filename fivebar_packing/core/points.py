@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from .paths import shipped_config
+
 MIN_POINTS = 10
 # Two points closer than this (mm) are "the same point".
 SAME_POINT_MM = 1e-6
@@ -232,15 +234,7 @@ def load_points(path: str | Path) -> DesiredPath:
 
 def default_points_file() -> Path:
     """The shipped Table 2 path (config/desired_path.yaml), installed or in the source tree."""
-    here = Path(__file__).resolve()
-    candidates = [here.parents[2] / 'config' / 'desired_path.yaml']
     try:
-        from ament_index_python.packages import get_package_share_directory
-
-        candidates.append(Path(get_package_share_directory('fivebar_packing')) / 'config' / 'desired_path.yaml')
-    except Exception:
-        pass
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise PointsError('the default points file config/desired_path.yaml was not found')
+        return shipped_config('desired_path.yaml')
+    except FileNotFoundError as exc:
+        raise PointsError(str(exc)) from None

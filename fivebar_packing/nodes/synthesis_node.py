@@ -32,6 +32,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..core import cell
 from ..core.motion import JOINTS, LimitError
+from ..core.paths import shipped_config
 from ..core.points import PointsError, load_points
 from ..ros import params as prm
 from ..ros.convert import json_msg, profile_to_msg
@@ -40,15 +41,6 @@ from ..ros.convert import json_msg, profile_to_msg
 # the current mechanism and profile at once, and only the newest one matters.
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 WORKER_TIMEOUT_S = 600.0
-
-
-def _share_config(name: str) -> Path:
-    here = Path(__file__).resolve().parents[2] / 'config' / name
-    if here.is_file():
-        return here
-    from ament_index_python.packages import get_package_share_directory
-
-    return Path(get_package_share_directory('fivebar_packing')) / 'config' / name
 
 
 @dataclass(frozen=True)
@@ -161,12 +153,12 @@ class SynthesisNode(Node):
                 self.get_logger().warning(f'{state_dir / "state.json"} unusable ({exc}); using the shipped mechanism')
         req = self.params.request()
         try:
-            doc = cell.paper_state(req, _share_config('paper_mechanism.yaml'))
+            doc = cell.paper_state(req, shipped_config('paper_mechanism.yaml'))
         except LimitError as exc:
             # Come up anyway: at the fastest timing within the limits, and say so.
             self.get_logger().error(f'cycle_s {req.cycle_s} s breaks the servo limits ({exc}); '
                                     'timing the start profile as cycle_s: auto instead')
-            doc = cell.paper_state(replace(req, cycle_s=None), _share_config('paper_mechanism.yaml'))
+            doc = cell.paper_state(replace(req, cycle_s=None), shipped_config('paper_mechanism.yaml'))
         self.get_logger().info(f"no saved result in {state_dir}: using the paper's mechanism (Table 11), cycle "
                                f"{doc['cycle_s']:.2f} s")
         return doc

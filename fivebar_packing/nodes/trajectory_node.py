@@ -13,6 +13,11 @@ Topics (relative; /fivebar by default):
   cycle_state       out  std_msgs/String JSON at 5 Hz: state, cycles, packages placed, crate fill.
   crank_profile     in   transient local, depth 1 (from synthesis_node).
   joint_states      in   sensor_msgs/JointState feedback, used by start.
+  can_bridge/state  in   std_msgs/String JSON from can_bridge_node (transient local, depth 1).
+                         "fault": hold where the setpoints are (the drives stop on their own);
+                         "ready" (drives enabled at `position`): hold there, and if the cell was
+                         running (or auto_start) restart from there through the jerk-limited
+                         start. This is how the bridge restarts motion after a recovery.
 Services: trajectory/start, trajectory/stop, trajectory/resume (std_srvs/Trigger).
 
 The stream runs on its own thread with a monotonic deadline clock, not a ROS timer, so that
@@ -31,7 +36,7 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time as RosTime
@@ -98,6 +103,8 @@ class TrajectoryNode(Node):
         group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(JointTrajectory, 'crank_profile', self._on_profile, LATCHED, callback_group=group)
         self.create_subscription(JointState, 'joint_states', self._on_feedback, 10, callback_group=group)
+        self.create_subscription(String, 'can_bridge/state', self._on_bridge_state, LATCHED, callback_group=group)
+        self._restart_on_ready = False
         self.create_service(Trigger, 'trajectory/start', self._start, callback_group=group)
         self.create_service(Trigger, 'trajectory/stop', self._stop, callback_group=group)
         self.create_service(Trigger, 'trajectory/resume', self._resume, callback_group=group)
@@ -165,6 +172,32 @@ class TrajectoryNode(Node):
             return
         if np.isfinite(pos).all() and np.isfinite(vel).all():
             self._feedback = (pos, vel)
+
+    def _on_bridge_state(self, msg: String) -> None:
+        try:
+            doc = json.loads(msg.data)
+            state = doc['state']
+            pos = np.array(doc.get('position', []), dtype=float)
+        except (ValueError, KeyError, TypeError):
+            self.get_logger().warning(f'unreadable can_bridge/state: {msg.data!r}')
+            return
+        with self._lock:
+            t = self._command_time()
+            running = self.seq.phase in (Phase.STARTING, Phase.CYCLING)
+            if state == 'fault':
+                self._restart_on_ready = self._restart_on_ready or running
+                self.seq.hold_at(t, self.seq.setpoint(t).pos)
+                self.get_logger().warning(f'CAN bridge fault, holding: {doc.get("reason", "")}')
+            elif state == 'ready' and pos.shape == (2,) and np.isfinite(pos).all():
+                idle = self.seq.phase == Phase.IDLE
+                restart = running or self._restart_on_ready or (
+                    idle and self.params.auto_start and self.seq.profile is not None)
+                self.seq.hold_at(t, pos)
+                self._restart_on_ready = False
+                if restart:
+                    self.seq.start(t, pos, np.zeros(2))
+                self.get_logger().info('drives ready at the fed-back position'
+                                       + ('; restarting the cycle from there' if restart else ''))
 
     # -- services -----------------------------------------------------------------------------
     def _do_start(self) -> str:
@@ -249,7 +282,7 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = TrajectoryNode()
-        executor = MultiThreadedExecutor(num_threads=2)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

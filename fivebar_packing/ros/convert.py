@@ -18,9 +18,12 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from ..core.drive import JointLimits, SetpointError, SetpointWindow, check_window
 from ..core.motion import EVENT_CODES, EVENT_NAMES, JOINTS, CycleEvent, CycleProfile
 
 
@@ -118,3 +121,42 @@ def setpoints_to_msg(stamp: Any, pos: np.ndarray, vel: np.ndarray, acc: np.ndarr
 
 def json_msg(doc: dict[str, Any]) -> String:
     return String(data=json.dumps(doc))
+
+
+def stamp_seconds(stamp: Any) -> float:
+    return float(stamp.sec) + float(stamp.nanosec) * 1e-9
+
+
+def msg_to_window(msg: JointTrajectory, joint_names: tuple[str, ...], limits: JointLimits) -> SetpointWindow:
+    """A /fivebar/joint_trajectory message as a checked SetpointWindow (times in s since the
+    epoch, the clock of header.stamp); SetpointError names what is unsafe."""
+    n = len(msg.joint_names)
+    pts = msg.points
+    if not pts:
+        raise SetpointError('no points')
+    if any(len(p.positions) != n for p in pts):
+        raise SetpointError(f'every point needs {n} positions')
+    has_va = all(len(p.velocities) == n and len(p.accelerations) == n for p in pts)
+    t0 = stamp_seconds(msg.header.stamp)
+    t = np.array([t0 + seconds(p.time_from_start) for p in pts])
+    pos = np.array([list(p.positions) for p in pts], dtype=float).reshape(len(pts), n)
+    vel = np.array([list(p.velocities) for p in pts], dtype=float).reshape(len(pts), n) if has_va else None
+    acc = np.array([list(p.accelerations) for p in pts], dtype=float).reshape(len(pts), n) if has_va else None
+    return check_window(list(msg.joint_names), joint_names, t, pos, vel, acc, limits)
+
+
+def joint_state_msg(stamp: Any, names: tuple[str, ...], pos: list[float], vel: list[float]) -> JointState:
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(names)
+    msg.position = [float(x) for x in pos]
+    msg.velocity = [float(x) for x in vel]
+    return msg
+
+
+def diagnostic_status(name: str, level: str, message: str, values: dict[str, Any],
+                      hardware_id: str = '') -> DiagnosticStatus:
+    """level: 'OK', 'WARN', 'ERROR' or 'STALE'."""
+    return DiagnosticStatus(level=getattr(DiagnosticStatus, level), name=name, message=message,
+                            hardware_id=hardware_id,
+                            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])

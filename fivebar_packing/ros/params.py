@@ -26,9 +26,9 @@ def str_param(node: Node, name: str, default: str, text: str, read_only: bool = 
         description=text, type=ParameterType.PARAMETER_STRING, read_only=read_only))
 
 
-def bool_param(node: Node, name: str, default: bool, text: str) -> None:
+def bool_param(node: Node, name: str, default: bool, text: str, read_only: bool = False) -> None:
     node.declare_parameter(name, bool(default), ParameterDescriptor(
-        description=text, type=ParameterType.PARAMETER_BOOL))
+        description=text, type=ParameterType.PARAMETER_BOOL, read_only=read_only))
 
 
 def str_list_param(node: Node, name: str, default: list[str], text: str, read_only: bool = True) -> None:

@@ -1,0 +1,182 @@
+"""What the CAN bridge needs without CAN: unit conversion, setpoint checks and sampling, bus load.
+
+* `JointCalibration` maps crank angles (rad, paper frame, unwrapped) to drive counts (int32,
+  wrapping as CiA 402 position counters do) and back.
+* `SetpointWindow` is one /fivebar/joint_trajectory message in core form: the setpoint at its
+  stamp and the look-ahead after it. `check_window` refuses anything unsafe with a reason;
+  `SetpointWindow.sample` interpolates (cubic Hermite) at the bus time.
+* `frame_bits` gives the length of a classic CAN frame, stuffing included, for the bus load.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+INT32_SPAN = 1 << 32
+
+
+class SetpointError(ValueError):
+    """A setpoint that must not reach the bus; the message names why."""
+
+
+@dataclass(frozen=True)
+class JointCalibration:
+    """One crank's drive: node id, encoder counts per motor turn, gear ratio (motor turns per
+    crank turn), direction (+1 or -1: sign of counts per positive theta) and the count at theta = 0."""
+
+    name: str
+    node_id: int
+    counts_per_rev: int = 10000
+    gear_ratio: float = 1.0
+    direction: int = 1
+    zero_offset: int = 0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.node_id <= 127:
+            raise ValueError(f'{self.name}: node_id must lie in 1..127, got {self.node_id}')
+        if self.counts_per_rev <= 0 or not self.gear_ratio > 0:
+            raise ValueError(f'{self.name}: counts_per_rev and gear_ratio must be positive')
+        if self.direction not in (1, -1):
+            raise ValueError(f'{self.name}: direction must be 1 or -1, got {self.direction}')
+
+    @property
+    def counts_per_rad(self) -> float:
+        return self.direction * self.counts_per_rev * self.gear_ratio / (2 * math.pi)
+
+    def to_counts(self, theta: float) -> int:
+        """Target position for 0x607A: int32, wrapped modulo 2**32 like the drive's counter."""
+        c = round(self.zero_offset + theta * self.counts_per_rad)
+        return (c + (1 << 31)) % INT32_SPAN - (1 << 31)
+
+    def to_rad(self, counts: int, near: float | None = None) -> float:
+        """Crank angle of a position count; with `near` (rad), the unwrapped angle nearest it."""
+        c = float(counts - self.zero_offset)
+        if near is not None:
+            expected = near * self.counts_per_rad
+            c += INT32_SPAN * round((expected - c) / INT32_SPAN)
+        return c / self.counts_per_rad
+
+    def velocity_to_counts(self, omega: float) -> float:
+        return omega * self.counts_per_rad
+
+    def velocity_to_rad(self, counts_per_s: float) -> float:
+        return counts_per_s / self.counts_per_rad
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint position range (rad) and the shared velocity and acceleration limits. The cranks
+    turn fully, so the position range is wide by default; narrow it where cables limit travel."""
+
+    position_min: tuple[float, float] = (-1e6, -1e6)
+    position_max: tuple[float, float] = (1e6, 1e6)
+    max_velocity: float = 6.0
+    max_acceleration: float = 40.0
+
+
+@dataclass(frozen=True)
+class SetpointWindow:
+    """Setpoints from one stream message: times (s, bus clock), positions, velocities and
+    accelerations (m, 2) in rad, rad/s, rad/s^2."""
+
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+
+    @property
+    def stamp(self) -> float:
+        return float(self.t[0])
+
+    @property
+    def end(self) -> float:
+        return float(self.t[-1])
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Position and velocity at t by cubic Hermite interpolation; None past the look-ahead."""
+        if t > self.end + 1e-9:
+            return None
+        if t <= self.t[0] or self.t.size == 1:
+            return self.pos[0].copy(), self.vel[0].copy()
+        k = int(np.searchsorted(self.t, t, side='right')) - 1
+        k = min(k, self.t.size - 2)
+        h = self.t[k + 1] - self.t[k]
+        s = (t - self.t[k]) / h
+        p0, p1, v0, v1 = self.pos[k], self.pos[k + 1], self.vel[k], self.vel[k + 1]
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        pos = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
+        dh00, dh10, dh01, dh11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+        vel = (dh00 * p0 + dh01 * p1) / h + dh10 * v0 + dh11 * v1
+        return pos, vel
+
+
+def check_window(names: list[str], expected: tuple[str, ...], t: np.ndarray, pos: np.ndarray,
+                 vel: np.ndarray | None, acc: np.ndarray | None, limits: JointLimits) -> SetpointWindow:
+    """A SetpointWindow from raw message fields, or SetpointError naming what is unsafe.
+
+    Joints may come in any order; they are reordered to `expected`. Missing velocities or
+    accelerations are refused too: the bridge does not guess them.
+    """
+    if sorted(names) != sorted(expected) or len(names) != len(expected):
+        raise SetpointError(f'joint names {list(names)} are not {list(expected)}')
+    order = [list(names).index(n) for n in expected]
+    if t.size == 0:
+        raise SetpointError('no points')
+    if vel is None or acc is None:
+        raise SetpointError('every point needs positions, velocities and accelerations')
+    fields = {'time': t, 'positions': pos, 'velocities': vel, 'accelerations': acc}
+    for what, arr in fields.items():
+        if not np.isfinite(arr).all():
+            raise SetpointError(f'non-finite {what}')
+    if t.size > 1 and not (np.diff(t) > 0).all():
+        raise SetpointError('look-ahead times are not increasing')
+    pos, vel, acc = pos[:, order], vel[:, order], acc[:, order]
+    lo, hi = np.array(limits.position_min), np.array(limits.position_max)
+    for j, name in enumerate(expected):
+        if (pos[:, j] < lo[j]).any() or (pos[:, j] > hi[j]).any():
+            raise SetpointError(f'{name} position {pos[:, j].min():.4g}..{pos[:, j].max():.4g} rad outside '
+                                f'{lo[j]:g}..{hi[j]:g} rad')
+        vmax = np.abs(vel[:, j]).max()
+        if vmax > limits.max_velocity:
+            raise SetpointError(f'{name} velocity {vmax:.4g} rad/s over the limit {limits.max_velocity:g} rad/s')
+        amax = np.abs(acc[:, j]).max()
+        if amax > limits.max_acceleration:
+            raise SetpointError(f'{name} acceleration {amax:.4g} rad/s^2 over the limit '
+                                f'{limits.max_acceleration:g} rad/s^2')
+    return SetpointWindow(t=t, pos=pos, vel=vel, acc=acc)
+
+
+def check_continuity(window: SetpointWindow, t: float, last_pos: np.ndarray, limits: JointLimits,
+                     period: float, names: tuple[str, ...]) -> None:
+    """Refuse a window whose setpoint at t jumps from the last commanded position by more than
+    the velocity limit allows in the time since (one period) plus 50 %."""
+    s = window.sample(t)
+    if s is None:
+        raise SetpointError(f'stale: look-ahead ends {t - window.end:.4f} s before the bus time')
+    step = np.abs(s[0] - last_pos)
+    allowed = 1.5 * limits.max_velocity * period + 1e-6
+    if (step > allowed).any():
+        j = int(np.argmax(step))
+        raise SetpointError(f'{names[j]} jumps {step[j]:.4g} rad in one period (at most {allowed:.4g} rad)')
+
+
+def frame_bits(n_data: int, stuffing: bool = True) -> int:
+    """Bits of a classic CAN frame with an 11-bit id and n_data bytes, interframe space included;
+    with worst-case bit stuffing over SOF..CRC when `stuffing`."""
+    if not 0 <= n_data <= 8:
+        raise ValueError(f'a classic CAN frame carries 0..8 data bytes, got {n_data}')
+    nominal = 47 + 8 * n_data
+    stuffed_region = 34 + 8 * n_data  # SOF, arbitration, control, data, CRC
+    return nominal + ((stuffed_region - 1) // 4 if stuffing else 0)
+
+
+def interpolation_period(period_s: float) -> tuple[int, int]:
+    """0x60C2 (value, index) with value * 10**index = period_s, value an integer 1..255."""
+    for index in range(-3, -7, -1):
+        value = period_s / 10.0**index
+        if abs(value - round(value)) < 1e-6 and 1 <= round(value) <= 255:
+            return round(value), index
+    raise ValueError(f'no 0x60C2 encoding for a period of {period_s} s')

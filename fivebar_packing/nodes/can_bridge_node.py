@@ -1,0 +1,288 @@
+"""can_bridge_node: drives the two crank servos over CANopen CiA 402 (CSP) from the setpoint stream.
+
+Topics and services (relative; /fivebar by default):
+  joint_trajectory      in   trajectory_msgs/JointTrajectory from trajectory_node. Best effort,
+                             keep last 5: the newest setpoint is all that matters, and a
+                             best-effort subscriber never asks the publisher to resend old ones.
+  joint_states          out  sensor_msgs/JointState from the TPDOs (rad, rad/s) at
+                             joint_states_rate_hz. Reliable, keep last 10.
+  can_bridge/state      out  std_msgs/String JSON {state, reason, position}. Transient local,
+                             depth 1. trajectory_node listens: on "fault" it holds; on "ready"
+                             (drives enabled at `position`) it restarts from there through its
+                             jerk-limited start, which is how a recovery restarts the motion.
+  /diagnostics          out  diagnostic_msgs/DiagnosticArray, 1 Hz: bus and both drives.
+  can_bridge/recover    srv  std_srvs/Trigger: fault reset, re-enable, hold until the stream
+                             starts at the actual position.
+  sim/crank_ab/fault,
+  sim/crank_fe/fault    srv  std_srvs/SetBool (simulate only): raise or clear a drive fault.
+
+The cyclic CAN loop (canbus/bridge.py) runs in a child process with the simulated drives, on its
+own deadline clock, so that this process's executor never shares its GIL (canbus/process.py has
+the measurement). This node only feeds it checked setpoint windows and reports what it sees.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from ..canbus.bridge import BridgeConfig, BringUpError
+from ..canbus.process import BridgeProcess, SimSpec
+from ..core.drive import JointCalibration, JointLimits, SetpointError
+from ..core.motion import JOINTS
+from ..core.paths import shipped_config
+from ..ros import params as prm
+from ..ros.convert import diagnostic_status, joint_state_msg, msg_to_window
+
+SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+SHIPPED_EDS = 'hybrid_servo.eds'
+AXES = ('crank_ab', 'crank_fe')  # parameter prefixes of the two drives
+
+
+class CanBridgeNode(Node):
+    def __init__(self, **kwargs: Any):
+        super().__init__('can_bridge_node', namespace='fivebar', **kwargs)
+        prm.str_param(self, 'interface', 'virtual', 'python-can interface: virtual (simulation) or socketcan',
+                      read_only=True)
+        prm.str_param(self, 'channel', 'can0', 'CAN channel (socketcan: can0)', read_only=True)
+        prm.int_param(self, 'bitrate', 1_000_000, 10_000, 1_000_000, 'bus bitrate, bit/s', read_only=True)
+        prm.bool_param(self, 'simulate', True, 'simulated drives on the virtual bus in this process', read_only=True)
+        prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'SYNC rate, Hz', read_only=True)
+        for axis, node_id, direction in (('crank_ab', 1, 1), ('crank_fe', 2, 1)):
+            prm.int_param(self, f'{axis}.node_id', node_id, 1, 127, f'{axis}: CANopen node id', read_only=True)
+            prm.int_param(self, f'{axis}.counts_per_rev', 10000, 1, 1 << 24, f'{axis}: encoder counts per motor turn',
+                          read_only=True)
+            prm.float_param(self, f'{axis}.gear_ratio', 1.0, 0.001, 1000.0, f'{axis}: motor turns per crank turn',
+                            read_only=True)
+            prm.int_param(self, f'{axis}.direction', direction, -1, 1, f'{axis}: +1 or -1, sign of counts per +theta',
+                          read_only=True)
+            prm.int_param(self, f'{axis}.zero_offset', 0, -(1 << 31), (1 << 31) - 1,
+                          f'{axis}: drive count at theta = 0', read_only=True)
+            prm.float_param(self, f'{axis}.position_min', -1e6, -1e6, 1e6, f'{axis}: lowest setpoint, rad')
+            prm.float_param(self, f'{axis}.position_max', 1e6, -1e6, 1e6, f'{axis}: highest setpoint, rad')
+        prm.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'refuse setpoints faster than this, rad/s')
+        prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'refuse setpoints accelerating more, rad/s^2')
+        prm.float_param(self, 'quick_stop_deceleration', 80.0, 0.1, 1e5, 'drive quick stop ramp (0x6085), rad/s^2',
+                        read_only=True)
+        prm.float_param(self, 'watchdog_s', 0.1, 0.002, 10.0, 'hold if no fresh setpoint within this, s')
+        prm.float_param(self, 'following_error_limit', 0.2, 0.001, 10.0, 'fault above this following error, rad')
+        prm.float_param(self, 'heartbeat_period_s', 0.1, 0.01, 10.0, 'drive heartbeat producer time (0x1017), s',
+                        read_only=True)
+        prm.float_param(self, 'heartbeat_timeout_s', 0.35, 0.02, 30.0, 'fault if a heartbeat is older, s')
+        prm.float_param(self, 'feedback_timeout_s', 0.05, 0.002, 10.0, 'fault if no TPDO for this long, s')
+        prm.float_param(self, 'rearm_tolerance', 0.02, 0.0001, 1.0,
+                        'after ready/recover, follow a stream only if it starts this close to the actual position, rad')
+        prm.str_param(self, 'can_log_file', '', 'log every frame sent and received (.log candump, .asc, .blf); "" off',
+                      read_only=True)
+        prm.str_param(self, 'eds_file', '', 'drive EDS; "" = the shipped config/hybrid_servo.eds', read_only=True)
+        prm.int_param(self, 'joint_states_rate_hz', 100, 10, 1000, 'joint_states rate, Hz', read_only=True)
+        prm.float_param(self, 'sim_lag_s', 0.004, 0.0, 0.5, 'simulated drives: first-order following lag, s',
+                        read_only=True)
+        prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
+        self.cfg = self._config({})
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+        self.state_pub = self.create_publisher(String, 'can_bridge/state', LATCHED)
+        self.joint_pub = self.create_publisher(JointState, 'joint_states', 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._fault = ''
+        self._setpoint_log_t = 0.0
+        self.refused = 0  # refused here (message checks); the loop counts its own (jumps, order)
+        self.last_refusal = ''
+        self.simulate = bool(self.get_parameter('simulate').value)
+        sim = SimSpec(lag_s=self.get_parameter('sim_lag_s').value) if self.simulate else None
+        rate = self.get_parameter('joint_states_rate_hz').value
+        # The child brings the drives up on its own; state changes come back through _on_bridge_state.
+        self.bridge = BridgeProcess(self.cfg, sim, status_period=1.0 / rate, on_state=self._on_bridge_state)
+        sim_names = {j.name: a for a, j in zip(AXES, self.cfg.joints, strict=True)}
+
+        stream = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(JointTrajectory, 'joint_trajectory', self._on_setpoints, SETPOINT_QOS,
+                                 callback_group=stream)
+        services = ReentrantCallbackGroup()
+        self.create_service(Trigger, 'can_bridge/recover', self._recover, callback_group=services)
+        if self.simulate:
+            for name, axis in sim_names.items():
+                self.create_service(SetBool, f'sim/{axis}/fault', self._sim_fault(name), callback_group=services)
+        reports = MutuallyExclusiveCallbackGroup()
+        self.create_timer(1.0 / rate, self._publish_joint_states, callback_group=reports)
+        self.create_timer(1.0, self._publish_diagnostics, callback_group=reports)
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _config(self, changes: dict[str, Any]) -> BridgeConfig:
+        """BridgeConfig from the parameters with `changes` applied; ValueError names a problem."""
+        def v(name: str) -> Any:
+            return changes[name] if name in changes else self.get_parameter(name).value
+        names = tuple(v('joint_names'))
+        if len(names) != 2 or len(set(names)) != 2:
+            raise ValueError(f'joint_names must be two different names, got {list(names)}')
+        joints = tuple(JointCalibration(name=n, node_id=v(f'{a}.node_id'), counts_per_rev=v(f'{a}.counts_per_rev'),
+                                        gear_ratio=v(f'{a}.gear_ratio'), direction=v(f'{a}.direction'),
+                                        zero_offset=v(f'{a}.zero_offset')) for a, n in zip(AXES, names, strict=True))
+        lo = tuple(v(f'{a}.position_min') for a in AXES)
+        hi = tuple(v(f'{a}.position_max') for a in AXES)
+        for a, low, high in zip(AXES, lo, hi, strict=True):
+            if low >= high:
+                raise ValueError(f'{a}.position_min ({low}) must be below {a}.position_max ({high})')
+        limits = JointLimits(position_min=lo, position_max=hi, max_velocity=v('max_velocity'),
+                             max_acceleration=v('max_acceleration'))
+        try:
+            eds = Path(v('eds_file')) if v('eds_file') else shipped_config(SHIPPED_EDS)
+        except FileNotFoundError as exc:
+            raise ValueError(str(exc)) from None
+        if not eds.is_file():
+            raise ValueError(f'no such EDS file: {eds}')
+        return BridgeConfig(
+            joints=joints, eds=eds, limits=limits, interface=v('interface'), channel=v('channel'),
+            bitrate=v('bitrate'), motor_rate_hz=v('motor_rate_hz'), watchdog_s=v('watchdog_s'),
+            following_error_limit=v('following_error_limit'), heartbeat_period_s=v('heartbeat_period_s'),
+            heartbeat_timeout_s=v('heartbeat_timeout_s'), feedback_timeout_s=v('feedback_timeout_s'),
+            quick_stop_deceleration=v('quick_stop_deceleration'), rearm_tolerance=v('rearm_tolerance'),
+            can_log_file=v('can_log_file'))
+
+    def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
+        try:
+            self._config({p.name: p.value for p in changes})
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, changes: list[Any]) -> None:
+        new = self._config({})
+        live = {f: getattr(new, f) for f in ('watchdog_s', 'following_error_limit', 'heartbeat_timeout_s',
+                                             'feedback_timeout_s', 'rearm_tolerance', 'limits')}
+        self.cfg = replace(self.cfg, **live)
+        self.bridge.update_config(self.cfg)  # one attribute swap in the loop: old or new, never half
+
+    # -- state ---------------------------------------------------------------------------------
+    def _on_bridge_state(self, state: str, reason: str, position: list[float]) -> None:
+        if state == 'fault':
+            self._fault = reason
+            self.get_logger().error(f'FAULT: {reason}' + ('; call can_bridge/recover' if 'bring-up' in reason else ''))
+        else:
+            if state == 'ready':
+                self._fault = ''
+            self.get_logger().info(f'{state}: {reason}')
+        self._publish_state(state, reason, position)
+
+    def _publish_state(self, state: str, reason: str, position: list[float]) -> None:
+        doc = {'state': state, 'reason': reason, 'position': position, 'joint_names': list(self.cfg.names)}
+        try:
+            self.state_pub.publish(String(data=json.dumps(doc)))
+        except Exception:
+            pass
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _on_setpoints(self, msg: JointTrajectory) -> None:
+        try:
+            self.bridge.submit(msg_to_window(msg, self.cfg.names, self.cfg.limits))
+        except SetpointError as exc:
+            self.refused += 1
+            self.last_refusal = str(exc)
+            now = self.get_clock().now().nanoseconds * 1e-9
+            if now - self._setpoint_log_t > 1.0:  # at most once a second at the motor rate
+                self._setpoint_log_t = now
+                self.get_logger().warning(f'setpoint refused, not sent: {exc} ({self.refused} so far)')
+
+    def _recover(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            response.message = self.bridge.recover()
+            response.success = True
+        except BringUpError as exc:
+            response.success = False
+            response.message = f'recover failed: {exc}'
+        self.get_logger().info(response.message)
+        return response
+
+    def _sim_fault(self, name: str) -> Any:
+        def handler(request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+            response.success, text = self.bridge.sim(name, 'set_fault', bool(request.data))
+            response.message = (f'simulated {name} drive fault {"raised" if request.data else "cleared"}'
+                                if response.success else text)
+            return response
+        return handler
+
+    # -- reports ------------------------------------------------------------------------------
+    def _publish_joint_states(self) -> None:
+        axes = self.bridge.status.get('axes', [])
+        if not axes or not all(a['has_feedback'] for a in axes):
+            return
+        self.joint_pub.publish(joint_state_msg(self.get_clock().now().to_msg(), self.cfg.names,
+                                               [a['position'] for a in axes], [a['velocity'] for a in axes]))
+
+    def _publish_diagnostics(self) -> None:
+        st = dict(self.bridge.status)
+        state = st.get('state', self.bridge.state)
+        fqn = self.get_fully_qualified_name()
+        if not self.bridge.alive:
+            level, message = 'ERROR', 'the CAN loop process has exited'
+        elif state == 'fault' or self._fault:
+            level, message = 'ERROR', self._fault or st.get('reason', '')
+        else:
+            level, message = ('WARN' if state == 'init' else 'OK'), f"{state}: {st.get('reason', '')}"
+        keys = ('frames', 'error_frames', 'syncs', 'late_syncs', 'missed_syncs')
+        values: dict[str, Any] = {'state': state, 'interface': self.cfg.interface, 'channel': self.cfg.channel,
+                                  'bitrate': self.cfg.bitrate, 'bus_load': f"{st.get('bus_load', 0.0):.4f}",
+                                  'sync_p99_late_ms': f"{st.get('sync_p99_late_ms', 0.0):.3f}"}
+        values.update({k: st.get(k, 0) for k in keys})
+        values.update({'refused_setpoints': self.refused + st.get('refused', 0),
+                       'last_refusal': st.get('last_refusal') or self.last_refusal,
+                       'waiting': st.get('waiting', '') if state == 'ready' else ''})
+        statuses = [diagnostic_status(f'{fqn}: CAN bus', level, message, values,
+                                      hardware_id=f'{self.cfg.interface}:{self.cfg.channel}')]
+        for a in st.get('axes', []):
+            drive_level = 'ERROR' if a['statusword'] & 0x08 or state == 'fault' else level
+            statuses.append(diagnostic_status(f"{fqn}: {a['name']} drive", drive_level, a['cia402_state'], {
+                'node_id': a['node_id'], 'cia402_state': a['cia402_state'], 'statusword': f"0x{a['statusword']:04X}",
+                'position_rad': f"{a['position']:.6f}", 'velocity_rad_s': f"{a['velocity']:.6f}",
+                'following_error_rad': f"{a['following_error']:.6f}", 'last_emcy': a['last_emcy'] or 'none',
+                'heartbeat_age_s': f"{a['heartbeat_age_s']:.3f}", 'nmt_state': a['nmt_state'], 'tpdos': a['tpdos']},
+                hardware_id=f"node {a['node_id']}"))
+        msg = DiagnosticArray(status=statuses)
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        self.bridge.on_state = None  # the context may be down already (Ctrl-C): no more logging
+        self.bridge.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = CanBridgeNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:  # parameters that do not fit together: say which, no traceback
+        print(f'can_bridge_node: {exc}', file=sys.stderr)
+        raise SystemExit(2) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()
