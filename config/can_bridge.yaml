@@ -38,3 +38,4 @@
     eds_file: ""              # "" = config/hybrid_servo.eds
     joint_states_rate_hz: 100
     sim_lag_s: 0.004          # simulated drives' first-order following lag
+    starve_grace_s: 0.04      # past the look-ahead, carry on at the last velocity this long, then quick stop

@@ -166,10 +166,11 @@ def test_enable_walk_timeout_names_the_transition(channel, monkeypatch):
 
 
 def test_csp_following_with_units_and_lag(running):
-    bridge, sim, streamer = running
+    bridge, sim, _ = running
     for axis in bridge.axes:
         drive = sim.drives[axis.cal.name]
-        assert drive.target == axis.cal.to_counts(axis.target) or abs(drive.target - axis.cal.to_counts(axis.target)) < 200
+        # the drive's target is the bridge's target in counts, one period older at most
+        assert abs(drive.target - axis.cal.to_counts(axis.target)) <= abs(axis.cal.counts_per_rad) * 0.6 / RATE + 1
         actual = drive.position_rad(axis.cal)
         # a first-order lag of 4 ms at up to 0.6 rad/s, plus a period of transport
         assert abs(actual - axis.target) < 0.6 * (0.004 + 3.0 / RATE) + 1e-3
@@ -253,18 +254,44 @@ def test_send_failure_faults(running):
     _assert_stops_both_and_holds(bridge, sim, ['CAN send failure', 'transmit buffer full'])
 
 
-def test_watchdog_holds_when_the_stream_stops(running):
+def test_a_stream_that_stops_while_moving_quick_stops_both(running):
     bridge, sim, streamer = running
     streamer.stop()
     t0 = time.monotonic()
-    wait_until(lambda: bridge.state == BridgeState.FAULT, 1.0, 'watchdog')
-    assert time.monotonic() - t0 <= bridge.cfg.watchdog_s + 0.1
-    assert 'watchdog' in bridge.reason
-    _assert_stops_both_and_holds(bridge, sim, ['watchdog'])
+    wait_until(lambda: bridge.state == BridgeState.FAULT, 1.0, 'starved')
+    assert time.monotonic() - t0 <= bridge.cfg.watchdog_s
+    assert all(a.controlword == Command.QUICK_STOP for a in bridge.axes)
+    _assert_stops_both_and_holds(bridge, sim, ['starved while moving'])
+
+
+class _Still(Streamer):
+    def window(self, t):
+        ts = t + np.arange(self.n + 1) / RATE
+        pos = np.repeat(self.start[None, :], ts.size, axis=0)
+        return SetpointWindow(ts, pos, np.zeros_like(pos), np.zeros_like(pos))
+
+
+def test_watchdog_at_rest_holds_and_follows_again_when_the_stream_returns(channel):
+    bridge, sim = make(channel)
+    bridge.open()
+    still = _Still(bridge, [a.position for a in bridge.axes])
+    try:
+        wait_until(lambda: bridge.state == BridgeState.FOLLOWING, 2.0, 'following')
+        still.stop()
+        t0 = time.monotonic()
+        wait_until(lambda: bridge.state == BridgeState.READY, 1.0, 'watchdog hold')
+        assert time.monotonic() - t0 <= bridge.cfg.watchdog_s + 0.05
+        assert 'watchdog' in bridge.reason and 'at rest' in bridge.reason
+        still = _Still(bridge, [a.position for a in bridge.axes])
+        wait_until(lambda: bridge.state == BridgeState.FOLLOWING, 1.0, 'following again')
+    finally:
+        still.stop()
+        bridge.close()
+        sim.close()
 
 
 def test_jumps_and_old_windows_are_refused_and_never_sent(running):
-    bridge, sim, streamer = running
+    bridge, _, streamer = running
     streamer.stop()
     now = time.time()
     good = streamer.window(now)

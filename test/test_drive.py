@@ -116,7 +116,7 @@ def test_frame_bits_match_the_can_frame_layout():
     assert frame_bits(0, stuffing=False) == 47 and frame_bits(8, stuffing=False) == 111
     assert frame_bits(8) == 135  # the worst-case standard data frame, IFS included
     assert frame_bits(6) == 95 + 20  # 95 nominal, at most one stuff bit per 4 of the 81 stuffed
-    with pytest.raises(ValueError, match='0..8'):
+    with pytest.raises(ValueError, match=r'0\.\.8'):
         frame_bits(9)
 
 

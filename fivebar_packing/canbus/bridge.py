@@ -87,6 +87,7 @@ class BridgeConfig:
     feedback_timeout_s: float = 0.05  # no TPDO for this long: fault
     quick_stop_deceleration: float = 80.0  # rad/s^2
     rearm_tolerance: float = 0.02  # rad
+    starve_grace_s: float = 0.04  # past the look-ahead, carry on at the last velocity this long
     sdo_timeout_s: float = 0.5
     state_timeout_s: float = 0.5
     bootup_timeout_s: float = 2.0
@@ -101,6 +102,8 @@ class BridgeConfig:
                             f'({self.heartbeat_period_s})')
         if self.watchdog_s < 2.0 / self.motor_rate_hz:
             problems.append(f'watchdog_s ({self.watchdog_s}) must cover at least two motor periods')
+        if not 0.0 <= self.starve_grace_s < self.watchdog_s:
+            problems.append(f'starve_grace_s ({self.starve_grace_s}) must lie in 0..watchdog_s ({self.watchdog_s})')
         if self.feedback_timeout_s < 2.0 / self.motor_rate_hz:
             problems.append(f'feedback_timeout_s ({self.feedback_timeout_s}) must cover at least two motor periods')
         try:
@@ -156,6 +159,7 @@ class BusStats:
     syncs: int = 0
     late_syncs: int = 0
     missed_syncs: int = 0
+    starved_periods: int = 0  # periods run on past the look-ahead (starve_grace_s)
     period_errors: deque[float] = field(default_factory=lambda: deque(maxlen=5000))
     window_t: float = field(default_factory=time.monotonic)
     window_bits: int = 0
@@ -190,6 +194,51 @@ def _realtime_priority(priority: int = 20) -> bool:
         return False
 
 
+class _FrameLog(can.Listener):
+    """python-can's own logger (.log, .asc, .blf by extension) shared by the notifier thread
+    (received frames) and the senders (sent frames), so one lock keeps the writer whole."""
+
+    def __init__(self, path: str):
+        self._writer = can.Logger(path)
+        self._lock = threading.Lock()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            self._writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        with self._lock:
+            self._writer.stop()
+
+
+class _Network(canopen.Network):
+    """canopen's Network, counting every frame it sends and logging it with its send time.
+
+    Logging our own frames here rather than having the bus echo them back (receive_own_messages)
+    halves the notifier's traffic in the process that runs the cyclic loop.
+    """
+
+    def __init__(self, bus: can.BusABC | None, stats: BusStats, channel: str):
+        super().__init__(bus)
+        self.stats = stats
+        self.channel = channel  # for the log lines, as the bus names received frames
+        self.frame_log: _FrameLog | None = None
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        if not self.bus:
+            raise RuntimeError('not connected to the CAN bus')
+        msg = can.Message(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data, is_remote_frame=remote,
+                          channel=self.channel, is_rx=False)
+        with self.send_lock:
+            msg.timestamp = time.time()
+            self.bus.send(msg)
+        self.stats.frames += 1
+        self.stats.bits += frame_bits(len(msg.data))
+        if self.frame_log is not None:
+            self.frame_log.on_message_received(msg)
+        self.check()
+
+
 class CanBridge:
     """Drives two CiA 402 drives in CSP from setpoint windows."""
 
@@ -207,7 +256,7 @@ class CanBridge:
         self._bus = bus
         self._network: canopen.Network | None = None
         self._nodes: list[canopen.RemoteNode] = []
-        self._log: can.Listener | None = None
+        self._log: _FrameLog | None = None
         self._lock = threading.RLock()
         self._feedback_cv = threading.Condition()
         self._inbox: SetpointWindow | None = None
@@ -220,6 +269,7 @@ class CanBridge:
         self._counter = 0
         self._wall_offset = time.time() - time.monotonic()
         self._pending_fault: str | None = None
+        self._commanded_velocity = np.zeros(2)  # rad/s, of the last sampled setpoint
         self.realtime = False  # whether the loop thread got SCHED_FIFO
 
     # -- bring-up -----------------------------------------------------------------------------
@@ -249,17 +299,14 @@ class CanBridge:
 
     def _connect(self) -> None:
         cfg = self.cfg
-        self._network = net = canopen.Network(self._bus)
+        self._network = net = _Network(self._bus, self.stats, cfg.channel)
         net.listeners.append(_BusListener(self))
         if cfg.can_log_file:
             Path(cfg.can_log_file).parent.mkdir(parents=True, exist_ok=True)
-            self._log = can.Logger(cfg.can_log_file)
+            self._log = net.frame_log = _FrameLog(cfg.can_log_file)
             net.listeners.append(self._log)
         if self._bus is None:
-            # Own frames come back through the notifier, so the log holds what was sent too,
-            # each with the interface's own time stamp.
-            self._bus = can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate,
-                                receive_own_messages=bool(cfg.can_log_file))
+            self._bus = can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
             net.bus = self._bus
         net.connect()
         for axis in self.axes:
@@ -466,13 +513,16 @@ class CanBridge:
                 self.stats.late_syncs += 1
             self.stats.period_errors.append(late)
             try:
-                self._cycle(now)
+                self._cycle(now, next_t)
             except (can.CanError, RuntimeError) as exc:
                 if not self._running:
                     break
                 self.fault(f'CAN send failure: {exc}')
 
-    def _cycle(self, now: float) -> None:
+    def _cycle(self, now: float, deadline: float) -> None:
+        """One period: faults checked at `now`, targets sampled at `deadline`, the SYNC instant
+        the drives apply them at (sampling at the wake-up time would put the loop's jitter
+        into the targets)."""
         with self._lock:
             self._check_faults(now)
             if self._enabling or self.state == BridgeState.INIT:
@@ -484,7 +534,7 @@ class CanBridge:
                         axis.controlword = Command.QUICK_STOP
                         axis.target = axis.position  # ignored while quick-stopping; no jump after
             else:
-                self._follow(now + self._wall_offset)
+                self._follow(deadline + self._wall_offset)
             frames = [(0x200 + a.cal.node_id, RPDO1.pack(a.controlword, a.cal.to_counts(a.target)))
                       for a in self.axes]
         net = self._network
@@ -494,10 +544,6 @@ class CanBridge:
         self._counter = self._counter % SYNC_OVERFLOW + 1
         net.send_message(SYNC_COB, bytes([self._counter]))
         self.stats.syncs += 1
-        sent = sum(frame_bits(len(d)) for _, d in frames) + frame_bits(1)
-        if self._log is None:  # with a log the bus hands our own frames back to the listener
-            self.stats.frames += len(frames) + 1
-            self.stats.bits += sent
 
     def _follow(self, t_bus: float) -> None:
         """READY/FOLLOWING: adopt the newest window if safe, then set the targets from it."""
@@ -531,6 +577,20 @@ class CanBridge:
         if s is not None:
             for a, q in zip(self.axes, s[0], strict=True):
                 a.target = float(q)
+            self._commanded_velocity = s[1]
+        elif np.abs(self._commanded_velocity).max() > MOVING_RAD_S:
+            gap = t_bus - self._window.end
+            if gap <= self.cfg.starve_grace_s:
+                # A late message (a stall of the publishing process): carry on at the last
+                # velocity for a few periods; the next window must then join up (continuity).
+                self.stats.starved_periods += 1
+                for a, v in zip(self.axes, self._commanded_velocity, strict=True):
+                    a.target += float(v) * self.cfg.period
+            else:
+                # Holding the last target would stop the cranks with no ramp at all; the
+                # drives' quick stop ramps down instead.
+                self._enter_fault(f'setpoint stream starved while moving: the look-ahead ended {gap:.4f} s ago '
+                                  f'(grace {self.cfg.starve_grace_s} s)')
 
     def _check_faults(self, now: float) -> None:
         """Every fault condition, once per period (lock held)."""
@@ -564,7 +624,12 @@ class CanBridge:
                                   f'(limit {cfg.following_error_limit} rad)')
                 return
         if self.state == BridgeState.FOLLOWING and (now + self._wall_offset) - self._fresh_t > cfg.watchdog_s:
-            self._enter_fault(f'watchdog: no fresh setpoint within {cfg.watchdog_s} s')
+            if np.abs(self._commanded_velocity).max() > MOVING_RAD_S:
+                self._enter_fault(f'watchdog: no fresh setpoint within {cfg.watchdog_s} s')
+            else:  # a pause at rest stopped nothing: hold, and follow again once the stream is back
+                self._window = None
+                self.waiting = f'watchdog: no fresh setpoint within {cfg.watchdog_s} s, holding at rest'
+                self._set_state(BridgeState.READY, self.waiting)
             return
         bus_state = getattr(self._bus, 'state', can.BusState.ACTIVE)
         if bus_state == can.BusState.ERROR:
@@ -584,6 +649,7 @@ class CanBridge:
             # at rest: hold at the last target with the drive enabled (the faulted one is off anyway)
         self._window = None
         self._inbox = None
+        self._commanded_velocity = np.zeros(2)
         self._set_state(BridgeState.FAULT, reason + ('; quick stop on both axes' if moving else '; holding both axes'))
 
     def _set_state(self, state: BridgeState, reason: str) -> None:
@@ -651,12 +717,14 @@ class CanBridge:
             'state': self.state.value, 'reason': self.reason, 'waiting': self.waiting,
             'refused': self.refused, 'last_refusal': self.last_refusal, 'realtime': self.realtime,
             'frames': st.frames, 'error_frames': st.error_frames, 'syncs': st.syncs, 'late_syncs': st.late_syncs,
-            'missed_syncs': st.missed_syncs,
+            'missed_syncs': st.missed_syncs, 'starved_periods': st.starved_periods,
             'axes': [{
                 'name': a.cal.name, 'node_id': a.cal.node_id, 'statusword': a.statusword, 'cia402_state': a.state.value,
                 'position': a.position, 'velocity': a.velocity, 'following_error': a.following_error,
                 'last_emcy': a.last_emcy, 'heartbeat_age_s': self.heartbeat_age(a), 'nmt_state': a.nmt_state,
-                'tpdos': a.tpdos, 'has_feedback': a.feedback_t is not None} for a in self.axes],
+                'tpdos': a.tpdos, 'has_feedback': a.feedback_t is not None,
+                # wall-clock time (s since the epoch, like ROS stamps) of the TPDO behind position
+                'feedback_time': (a.feedback_t or 0.0) + self._wall_offset} for a in self.axes],
         }
         if timing:
             errs = sorted(st.period_errors)
@@ -693,10 +761,6 @@ class CanBridge:
                 node.nmt.state = 'STOPPED'
         except (can.CanError, RuntimeError):
             pass
-        if self._log is not None:  # let the notifier hand the last own frames to the log
-            seen, deadline = self.stats.frames, time.monotonic() + 0.2
-            while self.stats.frames < seen + len(self._nodes) and time.monotonic() < deadline:
-                time.sleep(0.005)
         if self._network is not None:
             try:
                 self._network.disconnect()

@@ -39,7 +39,9 @@ class SimSpec:
 
 def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status_period: float) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and tells us to close
-    sys.setswitchinterval(0.0005)  # shorter GIL slices: the loop thread is back at its deadline sooner
+    # Short GIL slices: another thread of this process holds the GIL at most this long past a
+    # deadline (the loop thread has SCHED_FIFO for the CPU, but the GIL knows no priorities).
+    sys.setswitchinterval(0.0002)
     from .sim_drive import SimulatedDrives
 
     send_lock = threading.Lock()
@@ -58,10 +60,12 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     def report() -> None:
         n_timing = max(1, round(1.0 / status_period))  # full statistics once a second
         k = 0
+        next_t = time.monotonic()
         while running:
             send(('status', bridge.snapshot(timing=k % n_timing == 0)))
             k += 1
-            time.sleep(status_period)
+            next_t += status_period
+            time.sleep(max(0.0, next_t - time.monotonic()))
 
     threading.Thread(target=report, name='status', daemon=True).start()
     try:
@@ -108,7 +112,8 @@ class BridgeProcess:
     """Parent-side handle of the bridge child process."""
 
     def __init__(self, cfg: BridgeConfig, sim: SimSpec | None = None, status_period: float = 0.01,
-                 on_state: Callable[[str, str, list[float]], None] | None = None):
+                 on_state: Callable[[str, str, list[float]], None] | None = None,
+                 on_status: Callable[[dict[str, Any]], None] | None = None):
         ctx = mp.get_context('spawn')  # no fork: the parent runs rclpy threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child_main, args=(child, cfg, sim, status_period), name='can_cyclic_loop',
@@ -119,6 +124,7 @@ class BridgeProcess:
         self._replies: queue.Queue[tuple[bool, str]] = queue.Queue()
         self._closed = threading.Event()
         self.on_state = on_state
+        self.on_status = on_status
         self.status: dict[str, Any] = {}
         self.state = 'init'
         self.reason = ''
@@ -134,6 +140,8 @@ class BridgeProcess:
             kind = msg[0]
             if kind == 'status':
                 self.status = {**self.status, **msg[1]}  # timing figures come once a second
+                if self.on_status is not None:
+                    self.on_status(self.status)
             elif kind == 'state':
                 self.state, self.reason = msg[1], msg[2]
                 if self.on_state is not None:

@@ -36,6 +36,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallb
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time as RosTime
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -48,6 +49,7 @@ from ..core.motion import JOINTS
 from ..core.paths import shipped_config
 from ..ros import params as prm
 from ..ros.convert import diagnostic_status, joint_state_msg, msg_to_window
+from ..ros.spin import spin
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
@@ -88,6 +90,8 @@ class CanBridgeNode(Node):
         prm.float_param(self, 'feedback_timeout_s', 0.05, 0.002, 10.0, 'fault if no TPDO for this long, s')
         prm.float_param(self, 'rearm_tolerance', 0.02, 0.0001, 1.0,
                         'after ready/recover, follow a stream only if it starts this close to the actual position, rad')
+        prm.float_param(self, 'starve_grace_s', 0.04, 0.0, 10.0,
+                        'past the look-ahead, carry on at the last velocity this long before a quick stop, s')
         prm.str_param(self, 'can_log_file', '', 'log every frame sent and received (.log candump, .asc, .blf); "" off',
                       read_only=True)
         prm.str_param(self, 'eds_file', '', 'drive EDS; "" = the shipped config/hybrid_servo.eds', read_only=True)
@@ -110,7 +114,12 @@ class CanBridgeNode(Node):
         sim = SimSpec(lag_s=self.get_parameter('sim_lag_s').value) if self.simulate else None
         rate = self.get_parameter('joint_states_rate_hz').value
         # The child brings the drives up on its own; state changes come back through _on_bridge_state.
-        self.bridge = BridgeProcess(self.cfg, sim, status_period=1.0 / rate, on_state=self._on_bridge_state)
+        # joint_states go out from the reader thread as each status arrives (at joint_states_rate_hz
+        # on the child's deadline clock), not from an executor timer that jitters under load.
+        self._last_feedback_time = 0.0
+        self._forwarded_stamp = 0.0
+        self.bridge = BridgeProcess(self.cfg, sim, status_period=1.0 / rate, on_state=self._on_bridge_state,
+                                    on_status=self._publish_joint_states)
         sim_names = {j.name: a for a, j in zip(AXES, self.cfg.joints, strict=True)}
 
         stream = MutuallyExclusiveCallbackGroup()
@@ -122,7 +131,6 @@ class CanBridgeNode(Node):
             for name, axis in sim_names.items():
                 self.create_service(SetBool, f'sim/{axis}/fault', self._sim_fault(name), callback_group=services)
         reports = MutuallyExclusiveCallbackGroup()
-        self.create_timer(1.0 / rate, self._publish_joint_states, callback_group=reports)
         self.create_timer(1.0, self._publish_diagnostics, callback_group=reports)
 
     # -- parameters ---------------------------------------------------------------------------
@@ -155,6 +163,7 @@ class CanBridgeNode(Node):
             following_error_limit=v('following_error_limit'), heartbeat_period_s=v('heartbeat_period_s'),
             heartbeat_timeout_s=v('heartbeat_timeout_s'), feedback_timeout_s=v('feedback_timeout_s'),
             quick_stop_deceleration=v('quick_stop_deceleration'), rearm_tolerance=v('rearm_tolerance'),
+            starve_grace_s=v('starve_grace_s'),
             can_log_file=v('can_log_file'))
 
     def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
@@ -167,7 +176,7 @@ class CanBridgeNode(Node):
     def _apply_parameters(self, changes: list[Any]) -> None:
         new = self._config({})
         live = {f: getattr(new, f) for f in ('watchdog_s', 'following_error_limit', 'heartbeat_timeout_s',
-                                             'feedback_timeout_s', 'rearm_tolerance', 'limits')}
+                                             'feedback_timeout_s', 'rearm_tolerance', 'starve_grace_s', 'limits')}
         self.cfg = replace(self.cfg, **live)
         self.bridge.update_config(self.cfg)  # one attribute swap in the loop: old or new, never half
 
@@ -192,7 +201,12 @@ class CanBridgeNode(Node):
     # -- inputs -------------------------------------------------------------------------------
     def _on_setpoints(self, msg: JointTrajectory) -> None:
         try:
-            self.bridge.submit(msg_to_window(msg, self.cfg.names, self.cfg.limits))
+            window = msg_to_window(msg, self.cfg.names, self.cfg.limits)
+            # Every checked window need not cross to the loop process: one each quarter of the
+            # look-ahead (every 2nd at 500 Hz with 20 ms) keeps it fed with half the traffic.
+            if window.stamp - self._forwarded_stamp >= min(0.004, (window.end - window.stamp) / 4) - 1e-6:
+                self._forwarded_stamp = window.stamp
+                self.bridge.submit(window)
         except SetpointError as exc:
             self.refused += 1
             self.last_refusal = str(exc)
@@ -220,12 +234,21 @@ class CanBridgeNode(Node):
         return handler
 
     # -- reports ------------------------------------------------------------------------------
-    def _publish_joint_states(self) -> None:
-        axes = self.bridge.status.get('axes', [])
+    def _publish_joint_states(self, status: dict[str, Any]) -> None:
+        axes = status.get('axes', [])
         if not axes or not all(a['has_feedback'] for a in axes):
             return
-        self.joint_pub.publish(joint_state_msg(self.get_clock().now().to_msg(), self.cfg.names,
-                                               [a['position'] for a in axes], [a['velocity'] for a in axes]))
+        # Stamped with the time the drives reported the positions, not the time of publishing.
+        t = min(a['feedback_time'] for a in axes)
+        if t == self._last_feedback_time:
+            return
+        self._last_feedback_time = t
+        stamp = RosTime(nanoseconds=round(t * 1e9)).to_msg()
+        try:
+            self.joint_pub.publish(joint_state_msg(stamp, self.cfg.names, [a['position'] for a in axes],
+                                                   [a['velocity'] for a in axes]))
+        except Exception:
+            pass
 
     def _publish_diagnostics(self) -> None:
         st = dict(self.bridge.status)
@@ -237,7 +260,7 @@ class CanBridgeNode(Node):
             level, message = 'ERROR', self._fault or st.get('reason', '')
         else:
             level, message = ('WARN' if state == 'init' else 'OK'), f"{state}: {st.get('reason', '')}"
-        keys = ('frames', 'error_frames', 'syncs', 'late_syncs', 'missed_syncs')
+        keys = ('frames', 'error_frames', 'syncs', 'late_syncs', 'missed_syncs', 'starved_periods', 'realtime')
         values: dict[str, Any] = {'state': state, 'interface': self.cfg.interface, 'channel': self.cfg.channel,
                                   'bitrate': self.cfg.bitrate, 'bus_load': f"{st.get('bus_load', 0.0):.4f}",
                                   'sync_p99_late_ms': f"{st.get('sync_p99_late_ms', 0.0):.3f}"}
@@ -272,7 +295,7 @@ def main(args: list[str] | None = None) -> None:
         node = CanBridgeNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        spin(executor, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:  # parameters that do not fit together: say which, no traceback

@@ -27,6 +27,7 @@ executor load does not reach the setpoint timing.
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -49,6 +50,7 @@ from ..core.cycle import CellSequencer, CrateConfig, Phase
 from ..core.motion import JOINTS, LimitError, ServoLimits
 from ..ros import params as prm
 from ..ros.convert import MessageError, msg_to_profile, setpoints_to_msg
+from ..ros.spin import spin
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -278,13 +280,16 @@ class TrajectoryNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
+    # Shorter GIL slices: the stream thread gets back to its deadline sooner while a callback
+    # (a 1444-point profile arriving, say) runs on the executor thread.
+    sys.setswitchinterval(0.0005)
     rclpy.init(args=args)
     node = None
     try:
         node = TrajectoryNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        spin(executor, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
