@@ -78,7 +78,7 @@ def test_stream_rate_cycle_and_resynthesis_from_outside(cell):
     for _ in range(3):
         start = len(arrivals)
         t_end = time.monotonic() + 5.0
-        spin_until(ex, lambda: time.monotonic() >= t_end, 6.0)
+        spin_until(ex, lambda t_end=t_end: time.monotonic() >= t_end, 6.0)
         window = np.array(arrivals[start:])
         p99 = float(np.percentile(np.diff(window), 99))
         print(f"stream: {window.size} messages in 5 s, p99 gap {p99 * 1e3:.2f} ms")
