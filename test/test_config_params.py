@@ -1,4 +1,5 @@
-"""config/nodes.yaml names only parameters the nodes declare, with the declared types."""
+"""config/nodes.yaml and config/can_bridge.yaml name only parameters the nodes declare, with the
+declared types."""
 
 from pathlib import Path
 
@@ -6,19 +7,33 @@ import pytest
 import yaml
 from rclpy.parameter import Parameter
 
+from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
 from fivebar_packing.nodes.synthesis_node import SynthesisNode
 from fivebar_packing.nodes.trajectory_node import TrajectoryNode
 
 from .rclpy_harness import Harness
 
-CONFIG = yaml.safe_load((Path(__file__).resolve().parents[1] / 'config' / 'nodes.yaml').read_text())
+CONFIG_DIR = Path(__file__).resolve().parents[1] / 'config'
 
 
-@pytest.mark.parametrize('key, cls', [('/**/synthesis_node', SynthesisNode), ('/**/trajectory_node', TrajectoryNode)])
-def test_config_matches_declared_parameters(tmp_path, key, cls):
+def _flatten(doc, prefix=''):
+    """ROS parameter files nest dotted names (crank_ab: {node_id: 1} is crank_ab.node_id)."""
+    out = {}
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f'{prefix}{k}.'))
+        else:
+            out[f'{prefix}{k}'] = v
+    return out
+
+
+@pytest.mark.parametrize('file, key, cls', [('nodes.yaml', '/**/synthesis_node', SynthesisNode),
+                                            ('nodes.yaml', '/**/trajectory_node', TrajectoryNode),
+                                            ('can_bridge.yaml', '/**/can_bridge_node', CanBridgeNode)])
+def test_config_matches_declared_parameters(tmp_path, file, key, cls):
     h = Harness()
     try:
-        params = dict(CONFIG[key]['ros__parameters'])
+        params = _flatten(yaml.safe_load((CONFIG_DIR / file).read_text())[key]['ros__parameters'])
         if 'state_dir' in params:
             params['state_dir'] = str(tmp_path)
         node = h.add(cls(context=h.context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()]))
