@@ -36,6 +36,6 @@
     rearm_tolerance: 0.02     # rad: after ready/recover, follow only a stream starting this close
     can_log_file: ""          # e.g. /tmp/fivebar_can.log (.log candump | .asc | .blf); "" = off
     eds_file: ""              # "" = config/hybrid_servo.eds
-    joint_states_rate_hz: 100
+    joint_states_rate_hz: 125  # a margin over 100 Hz
     sim_lag_s: 0.004          # simulated drives' first-order following lag
     starve_grace_s: 0.04      # past the look-ahead, carry on at the last velocity this long, then quick stop

@@ -133,7 +133,7 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
         spin_for(ex, 5.0)
         windows.append(t_window)
         window_joints, window_setpoints = joints[j0:], setpoints[s0:]
-        assert len(window_joints) >= 0.98 * 100 * 5, len(window_joints)  # >= 100 Hz
+        assert len(window_joints) >= 100 * 5, len(window_joints)  # >= 100 Hz (125 Hz nominal)
         sp_t = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in window_setpoints])
         sp_q = np.array([m.points[0].positions for m in window_setpoints])
         vmax = np.abs([m.points[0].velocities for m in window_setpoints]).max()

@@ -95,7 +95,8 @@ class CanBridgeNode(Node):
         prm.str_param(self, 'can_log_file', '', 'log every frame sent and received (.log candump, .asc, .blf); "" off',
                       read_only=True)
         prm.str_param(self, 'eds_file', '', 'drive EDS; "" = the shipped config/hybrid_servo.eds', read_only=True)
-        prm.int_param(self, 'joint_states_rate_hz', 100, 10, 1000, 'joint_states rate, Hz', read_only=True)
+        prm.int_param(self, 'joint_states_rate_hz', 125, 10, 1000,
+                      'joint_states rate, Hz (125: a margin over the 100 Hz a monitor may rely on)', read_only=True)
         prm.float_param(self, 'sim_lag_s', 0.004, 0.0, 0.5, 'simulated drives: first-order following lag, s',
                         read_only=True)
         prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
