@@ -300,15 +300,16 @@ class CanBridge:
     def _connect(self) -> None:
         cfg = self.cfg
         self._network = net = _Network(self._bus, self.stats, cfg.channel)
-        net.listeners.append(_BusListener(self))
-        if cfg.can_log_file:
-            Path(cfg.can_log_file).parent.mkdir(parents=True, exist_ok=True)
-            self._log = net.frame_log = _FrameLog(cfg.can_log_file)
-            net.listeners.append(self._log)
         if self._bus is None:
             self._bus = can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
             net.bus = self._bus
         net.connect()
+        assert net.notifier is not None
+        net.notifier.add_listener(_BusListener(self))
+        if cfg.can_log_file:
+            Path(cfg.can_log_file).parent.mkdir(parents=True, exist_ok=True)
+            self._log = net.frame_log = _FrameLog(cfg.can_log_file)
+            net.notifier.add_listener(self._log)
         for axis in self.axes:
             node = net.add_node(axis.cal.node_id, str(cfg.eds))
             node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
@@ -352,8 +353,11 @@ class CanBridge:
             ('heartbeat producer time 0x1017', 0x1017, 0, round(cfg.heartbeat_period_s * 1e3)),
         ]
         for step, idx, sub, v in writes:
-            var = node.sdo[idx] if sub == 0 else node.sdo[idx][sub]
-            self._step(axis, step, lambda var=var, v=v: setattr(var, 'raw', v))
+            def download(idx: int = idx, sub: int = sub, v: int = v) -> None:
+                obj = node.object_dictionary[idx]
+                var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+                node.sdo.download(idx, sub, var.encode_raw(v))
+            self._step(axis, step, download)
 
         def map_pdos() -> None:
             rp, tp1, tp2 = node.rpdo[1], node.tpdo[1], node.tpdo[2]
@@ -415,7 +419,7 @@ class CanBridge:
                 axis.controlword = Command.DISABLE_VOLTAGE  # the reset acts on a rising edge of bit 7
                 self._wait_syncs(2)
             axis.controlword = cmd
-            self._wait_state(axis, lambda s, goal=goal: s == goal, timeout, step)
+            self._wait_state(axis, goal.__eq__, timeout, step)
         raise BringUpError(f'{axis.cal.name} (node {axis.cal.node_id}): did not reach operation enabled')
 
     def _wait_state(self, axis: Axis, ok: Callable[[DriveState], bool], timeout: float, step: str) -> None:
@@ -436,8 +440,8 @@ class CanBridge:
                 self._feedback_cv.wait(self.cfg.period)
 
     # -- feedback callbacks (notifier thread) -------------------------------------------------
-    def _tpdo1_callback(self, axis: Axis) -> Callable[[int, bytes, float], None]:
-        def cb(can_id: int, data: bytes, timestamp: float) -> None:
+    def _tpdo1_callback(self, axis: Axis) -> Callable[[int, bytearray, float], None]:
+        def cb(can_id: int, data: bytearray, timestamp: float) -> None:
             if len(data) < TPDO1.size:
                 return
             sw, counts = TPDO1.unpack_from(data)
@@ -450,8 +454,8 @@ class CanBridge:
                 self._feedback_cv.notify_all()
         return cb
 
-    def _tpdo2_callback(self, axis: Axis) -> Callable[[int, bytes, float], None]:
-        def cb(can_id: int, data: bytes, timestamp: float) -> None:
+    def _tpdo2_callback(self, axis: Axis) -> Callable[[int, bytearray, float], None]:
+        def cb(can_id: int, data: bytearray, timestamp: float) -> None:
             if len(data) >= TPDO2.size:
                 (axis.velocity_counts,) = TPDO2.unpack_from(data)
                 axis.velocity = axis.cal.velocity_to_rad(axis.velocity_counts)
@@ -713,7 +717,7 @@ class CanBridge:
         """Everything the ROS side reports (joint states, diagnostics), as plain values; without
         `timing` the costly SYNC statistics are left out (for the fast feedback stream)."""
         st = self.stats
-        doc = {
+        doc: dict[str, Any] = {
             'state': self.state.value, 'reason': self.reason, 'waiting': self.waiting,
             'refused': self.refused, 'last_refusal': self.last_refusal, 'realtime': self.realtime,
             'frames': st.frames, 'error_frames': st.error_frames, 'syncs': st.syncs, 'late_syncs': st.late_syncs,

@@ -65,8 +65,11 @@ class SimulatedDrive:
         self.node.add_read_callback(self._on_read)
 
     # -- object dictionary --------------------------------------------------------------------
-    def _value(self, index: int) -> int:
-        return int(self.node.sdo[index].raw)
+    def _value(self, index: int, subindex: int = 0) -> int:
+        """An integer object of this drive's dictionary (read callbacks, stored data, EDS default)."""
+        obj = self.node.object_dictionary[index]
+        var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
+        return int(var.decode_raw(self.node.get_data(index, subindex)))
 
     def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
         with self._lock:
@@ -96,12 +99,12 @@ class SimulatedDrive:
         """Enabled PDOs from the communication and mapping records: (cob id, [od entries])."""
         maps = []
         for n in range(2):
-            cob = int(self.node.sdo[com_base + n][1].raw)
+            cob = self._value(com_base + n, 1)
             if cob & 0x80000000:
                 continue
             entries = []
-            for k in range(1, int(self.node.sdo[map_base + n][0].raw) + 1):
-                m = int(self.node.sdo[map_base + n][k].raw)
+            for k in range(1, self._value(map_base + n, 0) + 1):
+                m = self._value(map_base + n, k)
                 obj = self.node.object_dictionary[m >> 16]
                 sub = (m >> 8) & 0xFF
                 entries.append(obj[sub] if sub and not isinstance(obj, canopen.objectdictionary.ODVariable) else obj)
@@ -109,7 +112,7 @@ class SimulatedDrive:
         return maps
 
     # -- NMT ----------------------------------------------------------------------------------
-    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         cmd, node_id = data[0], data[1]
         if node_id not in (0, self.node.id):
             return
@@ -137,7 +140,7 @@ class SimulatedDrive:
                 for cob, _ in self._rpdo:
                     self.network.subscribe(cob, self._on_rpdo)
 
-    def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt.state != 'OPERATIONAL':
             return
         with self._lock:
@@ -157,13 +160,13 @@ class SimulatedDrive:
     # -- the cycle ----------------------------------------------------------------------------
     def _period(self) -> float:
         try:
-            value = int(self.node.sdo[0x60C2][1].raw)
-            index = int(self.node.sdo[0x60C2][2].raw)
+            value = self._value(0x60C2, 1)
+            index = self._value(0x60C2, 2)
             return value * 10.0**index
         except Exception:
             return 0.002
 
-    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt.state != 'OPERATIONAL':
             return
         dt = self._dt
