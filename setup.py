@@ -30,6 +30,8 @@ setup(
             'synthesis_node = fivebar_packing.nodes.synthesis_node:main',
             'trajectory_node = fivebar_packing.nodes.trajectory_node:main',
             'can_bridge_node = fivebar_packing.nodes.can_bridge_node:main',
+            'packing_cell = fivebar_packing.cli.cell:main',
+            'fivebar-monitor = fivebar_packing.cli.monitor:main',
         ],
     },
 )

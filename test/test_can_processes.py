@@ -44,7 +44,9 @@ def cell(tmp_path):
         'synthesis': subprocess.Popen([str(BIN / 'synthesis_node'), '--ros-args', '-p',
                                        f'state_dir:={tmp_path / "state"}'], env=env, stdout=out['synthesis'],
                                       stderr=subprocess.STDOUT),
-        'trajectory': subprocess.Popen([str(BIN / 'trajectory_node')], env=env, stdout=out['trajectory'],
+        # the look-ahead of config/packing_cell.yaml: a stall of the stream path must not stop the test
+        'trajectory': subprocess.Popen([str(BIN / 'trajectory_node'), '--ros-args', '-p', 'lookahead_s:=0.1'],
+                                       env=env, stdout=out['trajectory'],
                                        stderr=subprocess.STDOUT),
         'bridge': subprocess.Popen([str(BIN / 'can_bridge_node'), *bridge_args], env=env, stdout=out['bridge'],
                                    stderr=subprocess.STDOUT),

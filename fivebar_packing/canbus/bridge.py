@@ -24,7 +24,6 @@ hold at the last target when at rest. Nothing moves again until `recover()`.
 from __future__ import annotations
 
 import math
-import os
 import struct
 import threading
 import time
@@ -49,10 +48,12 @@ from ..core.drive import (
     frame_bits,
     interpolation_period,
 )
+from ..realtime import realtime_priority
 
 SYNC_COB = 0x80
 SYNC_OVERFLOW = 240  # 0x1019: the SYNC counter runs 1..240
 SPIN_S = 0.0003  # spin this long before each deadline
+LOOP_PRIORITY = 20  # SCHED_FIFO priority of the CAN loop thread
 MOVING_RAD_S = 0.05  # above this a fault quick-stops rather than holds
 RPDO1 = struct.Struct('<Hi')  # controlword, target position
 TPDO1 = struct.Struct('<Hi')  # statusword, position actual
@@ -182,16 +183,6 @@ class _BusListener(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         self.bridge.fault(f'CAN bus error: {exc}')
-
-
-def _realtime_priority(priority: int = 20) -> bool:
-    """SCHED_FIFO for the calling thread (the cyclic loop), where the OS permits it (root or
-    CAP_SYS_NICE). On a loaded machine the SYNC period error comes from waiting for a CPU."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (AttributeError, OSError):
-        return False
 
 
 class _FrameLog(can.Listener):
@@ -495,7 +486,7 @@ class CanBridge:
 
     def _loop(self) -> None:
         period = self.cfg.period
-        self.realtime = _realtime_priority()
+        self.realtime = realtime_priority(LOOP_PRIORITY)
         next_t = time.monotonic()
         while self._running:
             next_t += period

@@ -44,14 +44,32 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     sys.setswitchinterval(0.0002)
     from .sim_drive import SimulatedDrives
 
-    send_lock = threading.Lock()
+    # Nothing that the loop thread calls may block on the pipe (a slow parent would stop the
+    # SYNCs): everything goes out through one sender thread. Status snapshots are dropped when
+    # the queue is full; state changes and replies are not.
+    outbox: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=64)
 
     def send(item: tuple[Any, ...]) -> None:
-        with send_lock:
+        if item[0] == 'status':
+            try:
+                outbox.put_nowait(item)
+            except queue.Full:
+                pass
+        else:
+            outbox.put(item)
+
+    def sender() -> None:
+        while True:
+            item = outbox.get()
             try:
                 conn.send(item)
             except (OSError, EOFError, BrokenPipeError):
-                pass
+                return
+            if item[0] == 'closed':
+                return
+
+    out_thread = threading.Thread(target=sender, name='pipe_sender', daemon=True)
+    out_thread.start()
 
     drives = SimulatedDrives(cfg.channel, cfg.eds, cfg.joints, sim.lag_s, sim.initial_rad, cfg.bitrate) if sim else None
     bridge = CanBridge(cfg, on_state=lambda s, r: send(('state', s.value, r, [a.position for a in bridge.axes])))
@@ -106,6 +124,7 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
         if drives is not None:
             drives.close()
         send(('closed',))
+        out_thread.join(timeout=2.0)
 
 
 class BridgeProcess:
@@ -121,6 +140,10 @@ class BridgeProcess:
         self._proc.start()
         child.close()
         self._send_lock = threading.Lock()
+        # The newest window waits here for the sender thread; the executor never blocks on the pipe.
+        self._window_slot: SetpointWindow | None = None
+        self._window_ready = threading.Event()
+        self._sender = threading.Thread(target=self._send_windows, name='can_bridge_sender', daemon=True)
         self._replies: queue.Queue[tuple[bool, str]] = queue.Queue()
         self._closed = threading.Event()
         self.on_state = on_state
@@ -130,6 +153,20 @@ class BridgeProcess:
         self.reason = ''
         self._reader = threading.Thread(target=self._read, name='can_bridge_reader', daemon=True)
         self._reader.start()
+        self._sender.start()
+
+    def _send_windows(self) -> None:
+        while not self._closed.is_set():
+            if not self._window_ready.wait(0.1):
+                continue
+            self._window_ready.clear()
+            w, self._window_slot = self._window_slot, None
+            if w is None:
+                continue
+            try:
+                self._send(('window', w.t, w.pos, w.vel, w.acc))
+            except (OSError, BrokenPipeError, ValueError):
+                return  # the child is gone; close() reports it
 
     def _read(self) -> None:
         while True:
@@ -157,10 +194,9 @@ class BridgeProcess:
             self._conn.send(item)
 
     def submit(self, window: SetpointWindow) -> None:
-        try:
-            self._send(('window', window.t, window.pos, window.vel, window.acc))
-        except (OSError, BrokenPipeError):
-            pass  # the child is gone; close() reports it
+        """Hand the newest window to the sender thread (an older one not yet sent is replaced)."""
+        self._window_slot = window
+        self._window_ready.set()
 
     def _request(self, item: tuple[Any, ...], timeout: float) -> tuple[bool, str]:
         while not self._replies.empty():

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallb
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.time import Time as RosTime
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -48,7 +50,7 @@ from ..core.drive import JointCalibration, JointLimits, SetpointError
 from ..core.motion import JOINTS
 from ..core.paths import shipped_config
 from ..ros import params as prm
-from ..ros.convert import diagnostic_status, joint_state_msg, msg_to_window
+from ..ros.convert import diagnostic_status, joint_state_msg, msg_to_window, peek_stamp
 from ..ros.spin import spin
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -119,13 +121,16 @@ class CanBridgeNode(Node):
         # on the child's deadline clock), not from an executor timer that jitters under load.
         self._last_feedback_time = 0.0
         self._forwarded_stamp = 0.0
+        self._forward_interval = 0.0
+        self.stream_count = 0  # setpoint messages received (diagnostics: the stream rate)
+        self._stream_mark = (time.monotonic(), 0)
         self.bridge = BridgeProcess(self.cfg, sim, status_period=1.0 / rate, on_state=self._on_bridge_state,
                                     on_status=self._publish_joint_states)
         sim_names = {j.name: a for a, j in zip(AXES, self.cfg.joints, strict=True)}
 
         stream = MutuallyExclusiveCallbackGroup()
         self.create_subscription(JointTrajectory, 'joint_trajectory', self._on_setpoints, SETPOINT_QOS,
-                                 callback_group=stream)
+                                 callback_group=stream, raw=True)
         services = ReentrantCallbackGroup()
         self.create_service(Trigger, 'can_bridge/recover', self._recover, callback_group=services)
         if self.simulate:
@@ -200,14 +205,20 @@ class CanBridgeNode(Node):
             pass
 
     # -- inputs -------------------------------------------------------------------------------
-    def _on_setpoints(self, msg: JointTrajectory) -> None:
+    def _on_setpoints(self, raw: bytes) -> None:
+        """Serialized setpoints (raw subscription): unpacking costs ~0.3 ms a message, so only the
+        windows that will cross to the loop are unpacked and checked, one each quarter of the
+        look-ahead (at most 8 ms apart); the others are covered by the window in force and never
+        reach the bus."""
+        self.stream_count += 1
+        stamp = peek_stamp(raw)
+        if stamp is not None and 0.0 <= stamp - self._forwarded_stamp < self._forward_interval - 1e-6:
+            return
         try:
-            window = msg_to_window(msg, self.cfg.names, self.cfg.limits)
-            # Every checked window need not cross to the loop process: one each quarter of the
-            # look-ahead (every 2nd at 500 Hz with 20 ms) keeps it fed with half the traffic.
-            if window.stamp - self._forwarded_stamp >= min(0.004, (window.end - window.stamp) / 4) - 1e-6:
-                self._forwarded_stamp = window.stamp
-                self.bridge.submit(window)
+            window = msg_to_window(deserialize_message(raw, JointTrajectory), self.cfg.names, self.cfg.limits)
+            self._forwarded_stamp = window.stamp
+            self._forward_interval = min(0.008, (window.end - window.stamp) / 4)
+            self.bridge.submit(window)
         except SetpointError as exc:
             self.refused += 1
             self.last_refusal = str(exc)
@@ -266,6 +277,10 @@ class CanBridgeNode(Node):
                                   'bitrate': self.cfg.bitrate, 'bus_load': f"{st.get('bus_load', 0.0):.4f}",
                                   'sync_p99_late_ms': f"{st.get('sync_p99_late_ms', 0.0):.3f}"}
         values.update({k: st.get(k, 0) for k in keys})
+        t_mark, n_mark = self._stream_mark
+        now = time.monotonic()
+        self._stream_mark = (now, self.stream_count)
+        values['stream_rate_hz'] = f'{(self.stream_count - n_mark) / max(now - t_mark, 1e-6):.1f}'
         values.update({'refused_setpoints': self.refused + st.get('refused', 0),
                        'last_refusal': st.get('last_refusal') or self.last_refusal,
                        'waiting': st.get('waiting', '') if state == 'ready' else ''})

@@ -14,6 +14,7 @@ points follow at time_from_start k * period (the look-ahead).
 from __future__ import annotations
 
 import json
+import struct
 from typing import Any
 
 import numpy as np
@@ -121,6 +122,15 @@ def setpoints_to_msg(stamp: Any, pos: np.ndarray, vel: np.ndarray, acc: np.ndarr
 
 def json_msg(doc: dict[str, Any]) -> String:
     return String(data=json.dumps(doc))
+
+
+def peek_stamp(raw: bytes) -> float | None:
+    """header.stamp (s) of a serialized message that starts with a std_msgs/Header, read without
+    unpacking the rest; None unless it is little-endian CDR."""
+    if len(raw) < 12 or raw[:2] != b'\x00\x01':
+        return None
+    sec, nanosec = struct.unpack_from('<iI', raw, 4)
+    return sec + nanosec * 1e-9
 
 
 def stamp_seconds(stamp: Any) -> float:

@@ -1,0 +1,67 @@
+# The packing cell's parameters, every node in one file (packing_cell, launch/packing_cell.launch.py,
+# or ros2 run fivebar_packing <node> --ros-args --params-file config/packing_cell.yaml).
+# The /** prefix matches the nodes in any namespace (/fivebar by default, /cell2 and so on).
+# Units: m only where stated, mm in the paper's frame, rad, rad/s, rad/s^2, rad/s^3, s, Hz.
+# Write doubles with a decimal point (ROS parameter types are strict).
+/**/synthesis_node:
+  ros__parameters:
+    points_file: ""          # "" = config/desired_path.yaml (Table 2); or a .yaml/.csv path
+    population: 100          # NSGA-II population (4..5000)
+    generations: 100         # per stage (1..100000)
+    seed: 1                  # runs repeat exactly
+    cycle_s: auto            # whole double cycle P->M->P->N->P in s (12.0 = the paper's 6 s per pick and place), or "auto": the shortest in the limits
+    dwell_p_s: 0.3           # cranks stopped at P for the grasp
+    dwell_m_s: 0.2           # ... at M and N for the release
+    dwell_n_s: 0.2
+    max_velocity: 6.0        # servo limits, both cranks
+    max_acceleration: 40.0
+    max_jerk: 5000.0
+    state_dir: "/tmp/fivebar_packing"   # last good result (state.json), written atomically
+/**/trajectory_node:
+  ros__parameters:
+    motor_rate_hz: 500       # setpoint rate (50..1000), read-only after start
+    lookahead_s: 0.1         # look-ahead in each message (node default 0.02): rides out a 100 ms stall of the
+                             # stream path, seen on a loaded 2-core machine with 20 and 40 ms look-aheads
+    max_velocity: 6.0        # refuse profiles beyond these; start/stop moves keep within them
+    max_acceleration: 40.0
+    max_jerk: 5000.0
+    crate_rows: 2            # Table 1: 365 mm / 180 mm
+    crate_layers: 5          # Table 1: 330 mm / 60 mm
+    auto_start: true         # start cycling when a profile arrives (simulation); false on a real cell
+/**/can_bridge_node:
+  ros__parameters:
+    interface: virtual        # python-can interface: virtual | socketcan
+    channel: can0             # socketcan device; for virtual, the in-process channel name
+    bitrate: 1000000          # bit/s
+    simulate: true            # start the simulated drives (only with interface: virtual)
+    motor_rate_hz: 500        # SYNC rate = trajectory_node's motor_rate_hz
+    crank_ab:                 # theta1, crank AB
+      node_id: 1
+      counts_per_rev: 10000   # encoder counts per motor turn
+      gear_ratio: 1.0         # motor turns per crank turn
+      direction: 1            # +1: counts grow with theta; -1: mounted the other way
+      zero_offset: 0          # drive count at theta = 0 (from the calibration at the key point P)
+      position_min: -1000000.0  # rad; the cranks turn fully, so no travel limit by default
+      position_max: 1000000.0
+    crank_fe:                 # theta5, crank FE
+      node_id: 2
+      counts_per_rev: 10000
+      gear_ratio: 1.0
+      direction: 1
+      zero_offset: 0
+      position_min: -1000000.0
+      position_max: 1000000.0
+    max_velocity: 6.0         # rad/s: setpoints above never reach the bus
+    max_acceleration: 40.0    # rad/s^2
+    quick_stop_deceleration: 80.0  # rad/s^2, written to 0x6085
+    watchdog_s: 0.1           # no fresh setpoint for this long while following: fault, stop both
+    following_error_limit: 0.2  # rad; also the drives' 0x6065 window
+    heartbeat_period_s: 0.1   # drives' producer heartbeat (0x1017)
+    heartbeat_timeout_s: 0.35 # a heartbeat older than this: fault
+    feedback_timeout_s: 0.05  # no TPDO for this long: fault
+    rearm_tolerance: 0.02     # rad: after ready/recover, follow only a stream starting this close
+    can_log_file: "/tmp/fivebar_packing/can.log"  # every frame (.log candump | .asc | .blf); "" = off
+    eds_file: ""              # "" = config/hybrid_servo.eds
+    joint_states_rate_hz: 125  # a margin over 100 Hz
+    sim_lag_s: 0.004          # simulated drives' first-order following lag
+    starve_grace_s: 0.04      # past the look-ahead, carry on at the last velocity this long, then quick stop

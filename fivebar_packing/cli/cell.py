@@ -1,0 +1,195 @@
+"""packing_cell: the whole packing cell with one command, in simulation by default.
+
+    packing_cell [--cycles N] [--params-file FILE] [--log-dir DIR] [--plain] [--ros-args ...]
+
+It starts synthesis_node, trajectory_node and can_bridge_node (with the simulated drives), each
+with the one parameters file (`config/packing_cell.yaml`) and the given --ros-args, and shows the
+live status of the cell. The nodes run as child processes of this one. Measured here, in one
+process the motor-rate paths suffer from the shared GIL: an in-process subscriber took only
+15-25 of the 500 setpoint messages a second, and the CAN loop's p99 SYNC error grew to 2.3 ms
+beside an executor. So each node gets its own process (the CAN loop a further one of its own),
+and packing_cell starts, watches and stops them.
+
+`--cycles N` ends it after N double cycles (2N packages); 0 runs until Ctrl-C. A full crate in
+simulation is swapped for an empty one after `--crate-swap-s` and cycling resumes. Ctrl-C (or the
+last cycle) stops the motion through trajectory/stop, then the nodes in order (trajectory, CAN
+bridge: drives disabled, NMT stop, bus and log closed; synthesis), and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
+
+from ..core.paths import shipped_config
+from .monitor import CellMonitor, StatusView
+
+NODES = ('synthesis_node', 'trajectory_node', 'can_bridge_node')
+STOP_ORDER = ('trajectory_node', 'can_bridge_node', 'synthesis_node')
+
+
+def _interrupt_when_parent_dies() -> None:
+    """In the child before exec: SIGINT when the parent dies (Linux prctl PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGINT)
+    except (OSError, AttributeError):
+        pass
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM (systemd, timeout) stops the cell like Ctrl-C
+
+
+def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    if '--ros-args' in argv:
+        i = argv.index('--ros-args')
+        return argv[:i], argv[i:]
+    return argv, []
+
+
+def _namespace(ros_args: list[str]) -> str:
+    for i, a in enumerate(ros_args):
+        if a in ('-r', '--remap') and i + 1 < len(ros_args) and ros_args[i + 1].startswith('__ns:='):
+            return ros_args[i + 1].split(':=', 1)[1]
+    return '/fivebar'
+
+
+class Cell:
+    """The child processes and the operator's view of them."""
+
+    def __init__(self, params_file: Path, ros_args: list[str], log_dir: Path):
+        self.params_file, self.ros_args, self.log_dir = params_file, ros_args, log_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: list[Any] = []
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        for name in NODES:
+            log = open(self.log_dir / f'{name}.log', 'ab')
+            self._logs.append(log)
+            # The file first: what the user gives after --ros-args (-p ...) overrides it.
+            cmd = [sys.executable, '-m', f'fivebar_packing.nodes.{name}', '--ros-args', '--params-file',
+                   str(self.params_file), *self.ros_args[1:]]
+            # Own sessions: Ctrl-C reaches only packing_cell, which then stops them in order. And
+            # should packing_cell die without that (SIGKILL), the kernel sends them SIGINT.
+            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                                preexec_fn=_interrupt_when_parent_dies)
+
+    def exited(self) -> dict[str, int]:
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def stop(self, timeout: float = 2.0) -> dict[str, int | None]:
+        codes: dict[str, int | None] = {}
+        for name in STOP_ORDER:
+            p = self.procs.get(name)
+            if p is None:
+                continue
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(1.0)
+            codes[name] = p.returncode
+        for log in self._logs:
+            log.close()
+        return codes
+
+
+def main(argv: list[str] | None = None) -> int:
+    own, ros_args = _split_ros_args(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog='packing_cell', description=__doc__.split('\n\n')[0],
+                                 epilog='Arguments from --ros-args on go to every node.')
+    ap.add_argument('--cycles', type=int, default=0, help='stop after N double cycles (2N packages); 0: run on')
+    ap.add_argument('--params-file', type=Path, default=None, help='default: the shipped config/packing_cell.yaml')
+    ap.add_argument('--log-dir', type=Path, default=Path('/tmp/fivebar_packing/logs'), help='the nodes\' logs')
+    ap.add_argument('--crate-swap-s', type=float, default=2.0, help='simulated crate change when full, s')
+    ap.add_argument('--plain', action='store_true', help='plain status lines even on a terminal')
+    ap.add_argument('--start-timeout-s', type=float, default=60.0, help='give up if the cell is not cycling by then')
+    args = ap.parse_args(own)
+    if args.cycles < 0:
+        ap.error('--cycles must be 0 or more')
+    params_file = args.params_file or shipped_config('packing_cell.yaml')
+    if not params_file.is_file():
+        ap.error(f'no such parameters file: {params_file}')
+    ns = _namespace(ros_args)
+
+    signal.signal(signal.SIGTERM, _terminate)
+    cell = Cell(params_file, ros_args, args.log_dir)
+    cell.start()  # before rclpy starts threads here: preexec_fn runs between fork and exec
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('packing_cell', context=ctx)
+    monitor = CellMonitor(node, ns, watch_stream=False)
+    stop_client = node.create_client(Trigger, f'{ns}/trajectory/stop')
+    resume_client = node.create_client(Trigger, f'{ns}/trajectory/resume')
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    interrupted = False
+    code = 0
+    print(f'packing_cell: nodes started (logs in {args.log_dir}), parameters {params_file}', flush=True)
+    t_start = time.monotonic()
+    full_since: float | None = None
+    try:
+        with StatusView(plain=True if args.plain else None) as view:
+            while True:
+                ex.spin_once(timeout_sec=0.1)
+                snap = monitor.snapshot()
+                view.show(snap)
+                dead = cell.exited()
+                if dead:
+                    print(f'packing_cell: {", ".join(f"{n} exited with code {c}" for n, c in dead.items())}; '
+                          f'see {args.log_dir}', file=sys.stderr)
+                    code = 1
+                    break
+                if args.cycles and snap['cycles'] >= args.cycles:
+                    break
+                if snap['state'] == 'paused':  # a full crate: the simulated operator swaps it
+                    full_since = full_since or time.monotonic()
+                    if time.monotonic() - full_since >= args.crate_swap_s and resume_client.service_is_ready():
+                        resume_client.call_async(Trigger.Request())
+                        full_since = None
+                if snap['cycles'] == 0 and snap['state'] in ('?', 'idle') and \
+                        time.monotonic() - t_start > args.start_timeout_s:
+                    print(f'packing_cell: the cell is not cycling after {args.start_timeout_s} s; '
+                          f'see {args.log_dir}', file=sys.stderr)
+                    code = 1
+                    break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        # Stop the motion first (jerk-limited, within the limits), then the nodes in order.
+        if stop_client.service_is_ready() and not cell.exited():
+            fut = stop_client.call_async(Trigger.Request())
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                ex.spin_once(timeout_sec=0.02)
+                if fut.done() and monitor.snapshot()['state'] in ('holding', 'idle'):
+                    break
+        final = monitor.snapshot()
+        codes = cell.stop()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    print(f"packing_cell: {'interrupted' if interrupted else 'done'} after {final['cycles']} cycles, "
+          f"{final['packages_placed']} packages placed; node exit codes {codes}", flush=True)
+    if any(c not in (0, None) and n != 'synthesis_node' for n, c in codes.items()):
+        code = code or 1
+    return code
+
+
+if __name__ == '__main__':
+    os.environ.setdefault('PYTHONUNBUFFERED', '1')
+    sys.exit(main())

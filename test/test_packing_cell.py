@@ -1,0 +1,135 @@
+"""packing_cell, the README's run command, from outside (issue 5's done list, items 1-3)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def _env(tmp_path, offset):
+    return dict(os.environ, ROS_DOMAIN_ID=str(offset + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+
+
+def _cell_args(tmp_path):
+    return ['--plain', '--log-dir', str(tmp_path / 'logs'), '--ros-args', '-p', f'can_log_file:={tmp_path / "can.log"}',
+            '-p', f'state_dir:={tmp_path / "state"}']
+
+
+@pytest.fixture
+def client():
+    made = []
+
+    def make(domain):
+        old = os.environ.get('ROS_DOMAIN_ID')
+        os.environ['ROS_DOMAIN_ID'] = domain
+        ctx = Context()
+        rclpy.init(context=ctx)
+        node = rclpy.create_node('outside_client', context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        made.append((node, ctx, old))
+        return node, ex
+    yield make
+    for node, ctx, old in made:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        if old is not None:
+            os.environ['ROS_DOMAIN_ID'] = old
+
+
+def spin_for(ex, seconds, cond=None):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.01)
+        if cond is not None and cond():
+            return True
+    return cond() if cond is not None else True
+
+
+@pytest.mark.slow
+def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp_path, client):
+    env = _env(tmp_path, 60)
+    cell = subprocess.Popen([str(ROOT / 'scripts' / 'run'), '--cycles', '3', *_cell_args(tmp_path)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node, ex = client(env['ROS_DOMAIN_ID'])
+    events, joints, diags, bridge = [], [], [], []
+    arrivals = []
+    node.create_subscription(String, '/fivebar/cycle_event', lambda m: events.append(m.data), 10)
+    node.create_subscription(JointState, '/fivebar/joint_states', joints.append, 50)
+    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    node.create_subscription(String, '/fivebar/can_bridge/state', lambda m: bridge.append(json.loads(m.data)), 10)
+    from trajectory_msgs.msg import JointTrajectory
+    node.create_subscription(JointTrajectory, '/fivebar/joint_trajectory', lambda m: arrivals.append(time.monotonic()),
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    try:
+        assert spin_for(ex, 60.0, lambda: events), 'no cycle event'
+        monitor = subprocess.Popen([str(BIN / 'fivebar-monitor'), '--duration', '4', '--plain', '--check'], env=env,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        n0 = len(arrivals)
+        spin_for(ex, 4.0)
+        rate = (len(arrivals) - n0) / 4.0
+        out, _ = monitor.communicate(timeout=20)
+        assert monitor.returncode == 0, out  # every expected topic seen
+        assert 'silent none' in out.splitlines()[-1], out.splitlines()[-1]
+        # The stream as this (Python, busy) client receives it, and the SYNC rate the monitor
+        # reads from the bridge's diagnostics: the motor rate on the bus.
+        assert rate >= 0.6 * 500, rate
+        motor = [float(line.split('| motor ')[1].split(' Hz')[0]) for line in out.splitlines() if '| motor ' in line]
+        assert max(motor) >= 490, motor
+        assert len(joints) > 100 and np.abs([j.velocity for j in joints[-50:]]).max() > 0
+        assert diags and diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
+        out, _ = cell.communicate(timeout=120)
+    finally:
+        if cell.poll() is None:
+            cell.send_signal(signal.SIGINT)
+            cell.wait(10)
+    assert cell.returncode == 0, out
+    assert 'done after 3 cycles, 6 packages placed' in out, out[-2000:]
+    for i, e in enumerate(events):
+        if e.startswith('place'):
+            assert i > 0 and events[i - 1] == 'pick:P', events
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_within_3_s_and_the_can_log_ends_disabled(tmp_path, client):
+    env = _env(tmp_path, 80)
+    cell = subprocess.Popen([str(BIN / 'packing_cell'), *_cell_args(tmp_path)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    node, ex = client(env['ROS_DOMAIN_ID'])
+    events = []
+    node.create_subscription(String, '/fivebar/cycle_event', lambda m: events.append(m.data), 10)
+    try:
+        assert spin_for(ex, 60.0, lambda: events), 'no cycle event'
+        spin_for(ex, 1.0)
+        t0 = time.monotonic()
+        cell.send_signal(signal.SIGINT)
+        out, _ = cell.communicate(timeout=10)
+        took = time.monotonic() - t0
+    finally:
+        if cell.poll() is None:
+            cell.kill()
+    assert cell.returncode == 0, out
+    assert took <= 3.0, took
+    assert 'interrupted' in out
+    frames = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(tmp_path / 'can.log')]
+    for nid in (1, 2):
+        rpdo = [d for c, d in frames if c == 0x200 + nid]
+        assert int.from_bytes(rpdo[-1][:2], 'little') == 0  # disable voltage
+        assert (0x000, bytes([0x02, nid])) in frames[-10:]  # NMT stop at the end
