@@ -52,7 +52,9 @@ from ..realtime import realtime_priority
 
 SYNC_COB = 0x80
 SYNC_OVERFLOW = 240  # 0x1019: the SYNC counter runs 1..240
-SPIN_S = 0.0003  # spin this long before each deadline
+# Spin this long before each deadline instead of sleeping. 0.3 ms gave a lower SYNC error but
+# held the GIL against the notifier thread, whose TPDO backlog then grew; so off by default.
+SPIN_S = 0.0
 LOOP_PRIORITY = 20  # SCHED_FIFO priority of the CAN loop thread
 MOVING_RAD_S = 0.05  # above this a fault quick-stops rather than holds
 RPDO1 = struct.Struct('<Hi')  # controlword, target position
@@ -136,6 +138,7 @@ class Axis:
     feedback_t: float | None = None  # monotonic time of the last TPDO1
     tpdos: int = 0
     sync_at_feedback: int = 0  # SYNCs sent when the last TPDO1 came
+    feedback_stamp: float = 0.0  # wall time (s) of the SYNC the last TPDO1 answered
     heartbeat_t: float | None = None
     nmt_state: int | None = None
     last_emcy: str = ''
@@ -261,6 +264,7 @@ class CanBridge:
         self._wall_offset = time.time() - time.monotonic()
         self._pending_fault: str | None = None
         self._commanded_velocity = np.zeros(2)  # rad/s, of the last sampled setpoint
+        self._sync_wall = time.time()  # when the last SYNC went out
         self.realtime = False  # whether the loop thread got SCHED_FIFO
 
     # -- bring-up -----------------------------------------------------------------------------
@@ -439,6 +443,8 @@ class CanBridge:
             axis.statusword, axis.position_counts = sw, counts
             axis.position = axis.cal.to_rad(counts, near=axis.position if axis.tpdos else None)
             axis.feedback_t = time.monotonic()
+            # CSP drives latch their actual values at the SYNC; the TPDO answers the last one sent.
+            axis.feedback_stamp = self._sync_wall
             axis.sync_at_feedback = self.stats.syncs
             axis.tpdos += 1
             with self._feedback_cv:
@@ -538,6 +544,7 @@ class CanBridge:
             net.send_message(cob, data)
         self._counter = self._counter % SYNC_OVERFLOW + 1
         net.send_message(SYNC_COB, bytes([self._counter]))
+        self._sync_wall = time.time()
         self.stats.syncs += 1
 
     def _follow(self, t_bus: float) -> None:
@@ -718,8 +725,8 @@ class CanBridge:
                 'position': a.position, 'velocity': a.velocity, 'following_error': a.following_error,
                 'last_emcy': a.last_emcy, 'heartbeat_age_s': self.heartbeat_age(a), 'nmt_state': a.nmt_state,
                 'tpdos': a.tpdos, 'has_feedback': a.feedback_t is not None,
-                # wall-clock time (s since the epoch, like ROS stamps) of the TPDO behind position
-                'feedback_time': (a.feedback_t or 0.0) + self._wall_offset} for a in self.axes],
+                # wall-clock time (s since the epoch, like ROS stamps) of the SYNC the position is for
+                'feedback_time': a.feedback_stamp} for a in self.axes],
         }
         if timing:
             errs = sorted(st.period_errors)
