@@ -263,6 +263,7 @@ class CanBridge:
         self._counter = 0
         self._wall_offset = time.time() - time.monotonic()
         self._pending_fault: str | None = None
+        self._polled: list[can.Listener] = []
         self._commanded_velocity = np.zeros(2)  # rad/s, of the last sampled setpoint
         self._sync_wall = time.time()  # when the last SYNC went out
         self.realtime = False  # whether the loop thread got SCHED_FIFO
@@ -486,6 +487,17 @@ class CanBridge:
 
     # -- the cyclic loop ----------------------------------------------------------------------
     def _start_loop(self) -> None:
+        # From here on the loop thread reads the bus itself, at the start of each period, instead
+        # of python-can's notifier thread: one thread fewer asking for the GIL, and the TPDOs of
+        # the last SYNC are always handled before the next (a notifier thread starved of the GIL
+        # on a busy machine was seen running 40 ms behind).
+        net = self._network
+        assert net is not None and net.notifier is not None
+        listeners = list(net.notifier.listeners)
+        self._polled = [x for x in listeners if isinstance(x, can.Listener)]  # ours and canopen's: all Listeners
+        for listener in listeners:
+            net.notifier.remove_listener(listener)
+        net.notifier.stop()  # with no listeners left: none of them is stopped (the log stays open)
         self._running = True
         self._thread = threading.Thread(target=self._loop, name='can_cyclic', daemon=True)
         self._thread.start()
@@ -520,10 +532,19 @@ class CanBridge:
                     break
                 self.fault(f'CAN send failure: {exc}')
 
+    def _receive(self) -> None:
+        """Everything that arrived since the last period, to canopen, the bus counters and the log."""
+        bus = self._bus
+        assert bus is not None
+        while (msg := bus.recv(0.0)) is not None:
+            for listener in self._polled:
+                listener.on_message_received(msg)
+
     def _cycle(self, now: float, deadline: float) -> None:
-        """One period: faults checked at `now`, targets sampled at `deadline`, the SYNC instant
-        the drives apply them at (sampling at the wake-up time would put the loop's jitter
-        into the targets)."""
+        """One period: feedback read, faults checked at `now`, targets sampled at `deadline`,
+        the SYNC instant the drives apply them at (sampling at the wake-up time would put the
+        loop's jitter into the targets)."""
+        self._receive()
         with self._lock:
             self._check_faults(now)
             if self._enabling or self.state == BridgeState.INIT:
