@@ -206,10 +206,9 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
     for nid in (1, 2):
         assert (0x000, bytes([0x01, nid])) in sent  # NMT start
         assert (0x600 + nid, bytes([0x2F, 0x60, 0x60, 0x00, 0x08, 0, 0, 0])) in sent  # 0x6060 = 8
-    # SYNC timing per 5 s window. The goal is p99 <= 0.5 ms. This 2-core machine runs three ROS
-    # processes, the CAN loop and the test client at once, and meets it in most runs but not all
-    # (best window 0.25-0.53 ms over ten runs, single windows up to 1.04 ms). So the suite asks
-    # the best window for twice the goal and every window for one period, and prints the figures.
+    # SYNC timing per 5 s window: the goal p99 <= 0.5 ms in the best window (measured 0.19-0.41 ms
+    # per window here, three ROS processes, the CAN loop and this client on two cores), and no
+    # window beyond 1 ms.
     p99s = []
     for t_window in windows:
         win = [m for m in frames if t_window[0] <= m.timestamp <= t_window[1]]
@@ -220,8 +219,8 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
         print(f'SYNC over 5 s: {sync_t.size} frames, mean period {periods.mean() * 1e3:.4f} ms, '
               f'p99 |error| {p99s[-1] * 1e3:.3f} ms, max {err.max() * 1e3:.3f} ms')
         assert abs(periods.mean() - PERIOD) <= 0.02 * PERIOD
-        assert p99s[-1] <= PERIOD
-    assert min(p99s) <= 1.0e-3, p99s
+        assert p99s[-1] <= 1.0e-3
+    assert min(p99s) <= 0.5e-3, p99s
     best = int(np.argmin(p99s))
     win = [m for m in frames if windows[best][0] <= m.timestamp <= windows[best][1]]
     sync_t = np.array([m.timestamp for m in win if m.arbitration_id == 0x80])
