@@ -1,5 +1,6 @@
 """`colcon build` of the package in a scratch workspace gives the layout `ros2 run` needs."""
 
+import ast
 import re
 import shutil
 import subprocess
@@ -46,3 +47,15 @@ def test_colcon_build_installs_ros2_run_layout(tmp_path):
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'fivebar_packing').is_file()
     for cfg in (ROOT / 'config').iterdir():
         assert (share / 'config' / cfg.name).is_file(), cfg.name
+    assert (share / 'launch' / 'packing_cell.launch.py').is_file()
+
+
+def test_launch_file_compiles_and_names_the_three_nodes():
+    """No `launch` package here (PyPI has none): the file must at least compile, define
+    generate_launch_description, and start the three nodes with the cell's parameters file."""
+    path = ROOT / 'launch' / 'packing_cell.launch.py'
+    tree = ast.parse(path.read_text(), str(path))
+    compile(tree, str(path), 'exec')
+    assert 'generate_launch_description' in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)}
+    assert {'synthesis_node', 'trajectory_node', 'can_bridge_node', 'packing_cell.yaml'} <= strings
