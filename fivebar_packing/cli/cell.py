@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
+import yaml
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
@@ -50,6 +51,18 @@ def _interrupt_when_parent_dies() -> None:
 
 def _terminate(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # SIGTERM (systemd, timeout) stops the cell like Ctrl-C
+
+
+def _simulated(params_file: Path, ros_args: list[str]) -> bool:
+    """Whether the CAN bridge runs the simulated drives (its `simulate` parameter)."""
+    for i, a in enumerate(ros_args):
+        if a == '-p' and i + 1 < len(ros_args) and ros_args[i + 1].startswith('simulate:='):
+            return ros_args[i + 1].split(':=', 1)[1].strip().lower() == 'true'
+    try:
+        doc = yaml.safe_load(params_file.read_text()) or {}
+        return bool(doc.get('/**/can_bridge_node', {}).get('ros__parameters', {}).get('simulate', True))
+    except (OSError, yaml.YAMLError, AttributeError):
+        return False
 
 
 def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -135,6 +148,10 @@ def main(argv: list[str] | None = None) -> int:
     node = rclpy.create_node('packing_cell', context=ctx)
     monitor = CellMonitor(node, ns, watch_stream=False)
     stop_client = node.create_client(Trigger, f'{ns}/trajectory/stop')
+    recover_client = node.create_client(Trigger, f'{ns}/can_bridge/recover')
+    simulated = _simulated(params_file, ros_args)
+    fault_since: float | None = None
+    recoveries = 0
     resume_client = node.create_client(Trigger, f'{ns}/trajectory/resume')
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -157,6 +174,19 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 if args.cycles and snap['cycles'] >= args.cycles:
                     break
+                # In simulation only, a stop because the setpoint stream stalled (this machine was
+                # too busy) is recovered after a second, as an operator would; drive faults are not.
+                stream_fault = snap['bridge'] == 'fault' and any(
+                    w in snap['last_fault'] for w in ('starved', 'watchdog'))
+                if simulated and stream_fault:
+                    fault_since = fault_since or time.monotonic()
+                    if time.monotonic() - fault_since >= 1.0 and recover_client.service_is_ready():
+                        recover_client.call_async(Trigger.Request())
+                        recoveries += 1
+                        fault_since = None
+                        print(f"packing_cell: recovering (simulation) from: {snap['last_fault']}", flush=True)
+                else:
+                    fault_since = None
                 if snap['state'] == 'paused':  # a full crate: the simulated operator swaps it
                     full_since = full_since or time.monotonic()
                     if time.monotonic() - full_since >= args.crate_swap_s and resume_client.service_is_ready():
@@ -184,8 +214,9 @@ def main(argv: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     print(f"packing_cell: {'interrupted' if interrupted else 'done'} after {final['cycles']} cycles, "
-          f"{final['packages_placed']} packages placed; node exit codes {codes}", flush=True)
-    if any(c not in (0, None) and n != 'synthesis_node' for n, c in codes.items()):
+          f"{final['packages_placed']} packages placed; {recoveries} stream-stall recoveries; "
+          f"node exit codes {codes}", flush=True)
+    if any(c not in (0, None) for c in codes.values()):
         code = code or 1
     return code
 

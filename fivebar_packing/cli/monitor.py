@@ -33,24 +33,25 @@ from trajectory_msgs.msg import JointTrajectory
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
-SILENT_AFTER_S = 2.0
-# (relative topic, type, QoS, latched): what a running cell publishes.
-EXPECTED: tuple[tuple[str, Any, QoSProfile, bool], ...] = (
-    ('joint_trajectory', JointTrajectory, BEST_EFFORT, False),
-    ('joint_states', JointState, BEST_EFFORT, False),
-    ('cycle_state', String, QoSProfile(depth=10), False),
-    ('cycle_event', String, QoSProfile(depth=10), False),
-    ('suction', Bool, LATCHED, True),
-    ('mechanism', String, LATCHED, True),
-    ('crank_profile', JointTrajectory, LATCHED, True),
-    ('can_bridge/state', String, LATCHED, True),
-    ('/diagnostics', DiagnosticArray, QoSProfile(depth=10), False),
+# (relative topic, type, QoS, silent after s; 0 = latched: once is enough): what a running cell
+# publishes. cycle_event comes on arrival at P, M, N only, seconds apart, and not at all while
+# holding; its silence is judged over a whole slow cycle.
+EXPECTED: tuple[tuple[str, Any, QoSProfile, float], ...] = (
+    ('joint_trajectory', JointTrajectory, BEST_EFFORT, 2.0),
+    ('joint_states', JointState, BEST_EFFORT, 2.0),
+    ('cycle_state', String, QoSProfile(depth=10), 2.0),
+    ('cycle_event', String, QoSProfile(depth=10), 15.0),
+    ('suction', Bool, LATCHED, 0.0),
+    ('mechanism', String, LATCHED, 0.0),
+    ('crank_profile', JointTrajectory, LATCHED, 0.0),
+    ('can_bridge/state', String, LATCHED, 0.0),
+    ('/diagnostics', DiagnosticArray, QoSProfile(depth=10), 3.0),
 )
 
 
 @dataclass
 class TopicSeen:
-    latched: bool
+    silent_after_s: float  # 0: latched
     arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
 
     def rate(self, now: float, span: float = 2.0) -> float:
@@ -60,7 +61,7 @@ class TopicSeen:
     def silent(self, now: float) -> bool:
         if not self.arrivals:
             return True
-        return not self.latched and now - self.arrivals[-1] > SILENT_AFTER_S
+        return self.silent_after_s > 0 and now - self.arrivals[-1] > self.silent_after_s
 
 
 class CellMonitor:
@@ -84,9 +85,9 @@ class CellMonitor:
         self.last_fault = ''
         self._syncs: deque[tuple[float, int]] = deque(maxlen=10)
         self._lock = threading.Lock()
-        for rel, msg_type, qos, latched in EXPECTED:
+        for rel, msg_type, qos, silent_after in EXPECTED:
             topic = rel if rel.startswith('/') else f'{self.namespace}/{rel}'
-            self.seen[topic] = TopicSeen(latched)
+            self.seen[topic] = TopicSeen(silent_after)
             if rel == 'joint_trajectory' and not watch_stream:
                 continue
             # the motor-rate stream is only counted: no need to unpack 500 messages a second
