@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
 
@@ -69,3 +73,48 @@ def wait_for(cond: Callable[[], Any], timeout: float, what: str) -> Any:
             return v
         time.sleep(0.02)
     raise AssertionError(f'timed out after {timeout} s: {what}')
+
+
+@contextmanager
+def outside_client(domain_id: str, name: str = 'outside_client') -> Iterator[tuple[Node, SingleThreadedExecutor]]:
+    """An rclpy node in its own context and domain, as a client outside the cell's processes."""
+    old = os.environ.get('ROS_DOMAIN_ID')
+    os.environ['ROS_DOMAIN_ID'] = domain_id
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(name, context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        yield node, ex
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        if old is None:
+            os.environ.pop('ROS_DOMAIN_ID', None)
+        else:
+            os.environ['ROS_DOMAIN_ID'] = old
+
+
+def spin_for(ex: SingleThreadedExecutor, seconds: float, cond: Callable[[], Any] | None = None) -> bool:
+    """Spin for `seconds`, or until cond() holds (then True); with no cond, True after the time."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.005)
+        if cond is not None and cond():
+            return True
+    return bool(cond()) if cond is not None else True
+
+
+def interrupt_all(procs: Iterable[subprocess.Popen[Any]], timeout: float = 10.0) -> None:
+    """SIGINT (after SIGCONT, for a stopped one) to each process still running; kill if it hangs."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGCONT)
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()

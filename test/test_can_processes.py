@@ -13,16 +13,14 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from .rclpy_harness import interrupt_all, outside_client, spin_for
 from .test_nodes import LATCHED
 
 BIN = Path(sys.executable).parent
@@ -51,40 +49,13 @@ def cell(tmp_path):
         'bridge': subprocess.Popen([str(BIN / 'can_bridge_node'), *bridge_args], env=env, stdout=out['bridge'],
                                    stderr=subprocess.STDOUT),
     }
-    old = os.environ.get('ROS_DOMAIN_ID')
-    os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
-    ctx = Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node('outside_client', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
     try:
-        yield node, ex, procs, log, tmp_path
+        with outside_client(env['ROS_DOMAIN_ID']) as (node, ex):
+            yield node, ex, procs, log, tmp_path
     finally:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
-        if old is not None:
-            os.environ['ROS_DOMAIN_ID'] = old
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.send_signal(signal.SIGINT)
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        interrupt_all(procs.values())
         for f in out.values():
             f.close()
-
-
-def spin_for(ex, seconds, cond=None):
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        ex.spin_once(timeout_sec=0.005)
-        if cond is not None and cond():
-            return True
-    return cond() if cond is not None else True
 
 
 def _bad_setpoints(now_ns):

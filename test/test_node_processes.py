@@ -2,7 +2,6 @@
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -11,13 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
+
+from .rclpy_harness import interrupt_all, outside_client, spin_for
 
 BIN = Path(sys.executable).parent
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
@@ -32,34 +30,15 @@ def cell(tmp_path):
         subprocess.Popen([str(BIN / 'trajectory_node')], env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True),
     ]
-    old = os.environ.get('ROS_DOMAIN_ID')
-    os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
-    ctx = Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node('outside_client', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
     try:
-        yield node, ex
+        with outside_client(env['ROS_DOMAIN_ID']) as client:
+            yield client
     finally:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
-        if old is not None:
-            os.environ['ROS_DOMAIN_ID'] = old
-        for p in procs:
-            p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        interrupt_all(procs)
 
 
 def spin_until(ex, cond, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and not cond():
-        ex.spin_once(timeout_sec=0.01)
-    return cond()
+    return spin_for(ex, timeout, cond)
 
 
 @pytest.mark.slow

@@ -6,18 +6,18 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+
+from .rclpy_harness import outside_client, spin_for
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -34,33 +34,9 @@ def _cell_args(tmp_path):
 
 @pytest.fixture
 def client():
-    made = []
-
-    def make(domain):
-        old = os.environ.get('ROS_DOMAIN_ID')
-        os.environ['ROS_DOMAIN_ID'] = domain
-        ctx = Context()
-        rclpy.init(context=ctx)
-        node = rclpy.create_node('outside_client', context=ctx)
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        made.append((node, ctx, old))
-        return node, ex
-    yield make
-    for node, ctx, old in made:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
-        if old is not None:
-            os.environ['ROS_DOMAIN_ID'] = old
-
-
-def spin_for(ex, seconds, cond=None):
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        ex.spin_once(timeout_sec=0.01)
-        if cond is not None and cond():
-            return True
-    return cond() if cond is not None else True
+    """make(domain) -> (node, executor) of an outside client; closed after the test."""
+    with ExitStack() as stack:
+        yield lambda domain: stack.enter_context(outside_client(domain))
 
 
 @pytest.mark.slow

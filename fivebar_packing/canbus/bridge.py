@@ -52,9 +52,6 @@ from ..realtime import realtime_priority
 
 SYNC_COB = 0x80
 SYNC_OVERFLOW = 240  # 0x1019: the SYNC counter runs 1..240
-# Spin this long before each deadline instead of sleeping. 0.3 ms gave a lower SYNC error but
-# held the GIL against the notifier thread, whose TPDO backlog then grew; so off by default.
-SPIN_S = 0.0
 LOOP_PRIORITY = 20  # SCHED_FIFO priority of the CAN loop thread
 MOVING_RAD_S = 0.05  # above this a fault quick-stops rather than holds
 RPDO1 = struct.Struct('<Hi')  # controlword, target position
@@ -509,12 +506,8 @@ class CanBridge:
         while self._running:
             next_t += period
             delay = next_t - time.monotonic()
-            if delay > SPIN_S:
-                time.sleep(delay - SPIN_S)
-            # The last stretch is spun, not slept: waking from sleep means waiting for the CPU and
-            # then for the GIL, and on a loaded machine that is where the period error comes from.
-            while time.monotonic() < next_t:
-                pass
+            if delay > 0:
+                time.sleep(delay)
             now = time.monotonic()
             late = now - next_t
             if late > period:  # whole periods lost: count them, keep the grid
@@ -536,9 +529,12 @@ class CanBridge:
         """Everything that arrived since the last period, to canopen, the bus counters and the log."""
         bus = self._bus
         assert bus is not None
-        while (msg := bus.recv(0.0)) is not None:
-            for listener in self._polled:
-                listener.on_message_received(msg)
+        try:
+            while (msg := bus.recv(0.0)) is not None:
+                for listener in self._polled:
+                    listener.on_message_received(msg)
+        except can.CanError as exc:
+            self.fault(f'CAN receive failure: {exc}')
 
     def _cycle(self, now: float, deadline: float) -> None:
         """One period: feedback read, faults checked at `now`, targets sampled at `deadline`,

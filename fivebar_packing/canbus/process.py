@@ -1,9 +1,9 @@
 """The CAN bridge in a child process of its own, so that no ROS executor shares its GIL.
 
-Measured here (2 cores, 500 Hz, simulated drives, CAN log on): with the rclpy executor, the
-setpoint subscription and joint_states publishing in the same process as the cyclic loop, the
-p99 SYNC period error was 2.3 ms; with the loop and the simulated drives in a child process
-(python-can's virtual bus cannot cross processes, so the drives go with it) it is ~0.3 ms.
+Measured during development (2 cores, 500 Hz, simulated drives, CAN log on): with the rclpy
+executor, the setpoint subscription and joint_states publishing in the same process as the
+cyclic loop, the p99 SYNC period error was 2.3 ms; in a child process (python-can's virtual bus
+cannot cross processes, so the drives go with it) it is 0.19-0.41 ms (test_can_processes.py).
 
 The parent (can_bridge_node) sends checked setpoint windows and commands over a pipe; the child
 sends back state changes at once and a status snapshot at the joint_states rate. If the parent

@@ -24,20 +24,17 @@ the measurement). This node only feeds it checked setpoint windows and reports w
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rclpy.time import Time as RosTime
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -50,8 +47,8 @@ from ..core.drive import JointCalibration, JointLimits, SetpointError
 from ..core.motion import JOINTS
 from ..core.paths import shipped_config
 from ..ros import params as prm
-from ..ros.convert import diagnostic_status, joint_state_msg, msg_to_window, peek_stamp
-from ..ros.spin import spin
+from ..ros.convert import diagnostic_status, joint_state_msg, peek_stamp, raw_to_window
+from ..ros.spin import run_node
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
@@ -110,7 +107,6 @@ class CanBridgeNode(Node):
         self.joint_pub = self.create_publisher(JointState, 'joint_states', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._fault = ''
-        self._setpoint_log_t = 0.0
         self.refused = 0  # refused here (message checks); the loop counts its own (jumps, order)
         self.last_refusal = ''
         self.simulate = bool(self.get_parameter('simulate').value)
@@ -215,17 +211,15 @@ class CanBridgeNode(Node):
         if stamp is not None and 0.0 <= stamp - self._forwarded_stamp < self._forward_interval - 1e-6:
             return
         try:
-            window = msg_to_window(deserialize_message(raw, JointTrajectory), self.cfg.names, self.cfg.limits)
+            window = raw_to_window(raw, self.cfg.names, self.cfg.limits)
             self._forwarded_stamp = window.stamp
             self._forward_interval = min(0.008, (window.end - window.stamp) / 4)
             self.bridge.submit(window)
         except SetpointError as exc:
             self.refused += 1
             self.last_refusal = str(exc)
-            now = self.get_clock().now().nanoseconds * 1e-9
-            if now - self._setpoint_log_t > 1.0:  # at most once a second at the motor rate
-                self._setpoint_log_t = now
-                self.get_logger().warning(f'setpoint refused, not sent: {exc} ({self.refused} so far)')
+            self.get_logger().warning(f'setpoint refused, not sent: {exc} ({self.refused} so far)',
+                                      throttle_duration_sec=1.0)  # at the motor rate: once a second
 
     def _recover(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         try:
@@ -305,22 +299,7 @@ class CanBridgeNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = CanBridgeNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin(executor, node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # parameters that do not fit together: say which, no traceback
-        print(f'can_bridge_node: {exc}', file=sys.stderr)
-        raise SystemExit(2) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node('can_bridge_node', CanBridgeNode, SingleThreadedExecutor, args)
 
 
 if __name__ == '__main__':

@@ -19,10 +19,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -36,6 +35,7 @@ from ..core.paths import shipped_config
 from ..core.points import PointsError, load_points
 from ..ros import params as prm
 from ..ros.convert import json_msg, profile_to_msg
+from ..ros.spin import run_node
 
 # Latched results: a late subscriber (the trajectory node after a restart, a monitor) must get
 # the current mechanism and profile at once, and only the newest one matters.
@@ -273,19 +273,7 @@ class SynthesisNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SynthesisNode()
-        executor = MultiThreadedExecutor(num_threads=3)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node('synthesis_node', SynthesisNode, lambda: MultiThreadedExecutor(num_threads=3), args)
 
 
 if __name__ == '__main__':

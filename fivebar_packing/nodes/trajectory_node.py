@@ -37,7 +37,7 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time as RosTime
@@ -50,7 +50,7 @@ from ..core.cycle import CellSequencer, CrateConfig, Phase
 from ..core.motion import JOINTS, LimitError, ServoLimits
 from ..ros import params as prm
 from ..ros.convert import MessageError, msg_to_profile, setpoints_to_msg
-from ..ros.spin import spin
+from ..ros.spin import run_node
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -283,19 +283,7 @@ def main(args: list[str] | None = None) -> None:
     # Shorter GIL slices: the stream thread gets back to its deadline sooner while a callback
     # (a 1444-point profile arriving, say) runs on the executor thread.
     sys.setswitchinterval(0.0005)
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = TrajectoryNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin(executor, node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node('trajectory_node', TrajectoryNode, SingleThreadedExecutor, args)
 
 
 if __name__ == '__main__':

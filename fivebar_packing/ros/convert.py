@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -153,6 +154,16 @@ def msg_to_window(msg: JointTrajectory, joint_names: tuple[str, ...], limits: Jo
     vel = np.array([list(p.velocities) for p in pts], dtype=float).reshape(len(pts), n) if has_va else None
     acc = np.array([list(p.accelerations) for p in pts], dtype=float).reshape(len(pts), n) if has_va else None
     return check_window(list(msg.joint_names), joint_names, t, pos, vel, acc, limits)
+
+
+def raw_to_window(raw: bytes, joint_names: tuple[str, ...], limits: JointLimits) -> SetpointWindow:
+    """msg_to_window of a serialized message; one that rclpy cannot unpack is a SetpointError too
+    (rclpy raises TypeError or RuntimeError for it, which must not end the node)."""
+    try:
+        msg = deserialize_message(raw, JointTrajectory)
+    except (TypeError, RuntimeError) as exc:
+        raise SetpointError(f'unreadable message ({len(raw)} bytes): {exc}') from None
+    return msg_to_window(msg, joint_names, limits)
 
 
 def joint_state_msg(stamp: Any, names: tuple[str, ...], pos: list[float], vel: list[float]) -> JointState:
