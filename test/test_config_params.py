@@ -42,3 +42,13 @@ def test_config_matches_declared_parameters(tmp_path, file, key, cls):
             assert node.get_parameter(k).value == v, k
     finally:
         h.close()
+
+
+def test_rviz_config_shows_the_markers_in_their_frame():
+    """config/fivebar.rviz: the fixed frame is trajectory_node's markers_frame, the topic its markers."""
+    rviz = yaml.safe_load((CONFIG_DIR / 'fivebar.rviz').read_text())['Visualization Manager']
+    nodes = yaml.safe_load((CONFIG_DIR / 'packing_cell.yaml').read_text())['/**/trajectory_node']['ros__parameters']
+    assert rviz['Global Options']['Fixed Frame'] == nodes['markers_frame'] == 'fivebar'
+    marker_displays = [d for d in rviz['Displays'] if d['Class'] == 'rviz_default_plugins/MarkerArray']
+    assert [d['Topic']['Value'] for d in marker_displays] == ['/fivebar/markers']
+    assert rviz['Views']['Current']['Class'] == 'rviz_default_plugins/TopDownOrtho'  # looking at the XY plane

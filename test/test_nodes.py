@@ -2,6 +2,7 @@
 
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
 
 from fivebar_packing.core.motion import ServoLimits, finite_difference_peaks
 from fivebar_packing.nodes.synthesis_node import SynthesisNode
@@ -168,3 +170,38 @@ def test_two_cells_side_by_side_without_crosstalk(harness, tmp_path):
     assert probe.count_publishers('/cell1/joint_trajectory') == 1
     assert probe.count_publishers('/cell2/joint_trajectory') == 1
     assert probe.count_publishers('/fivebar/joint_trajectory') == 0
+
+
+def _by_ns(arr):
+    return {(m.ns, m.id): m for m in arr.markers}
+
+
+def test_markers_draw_the_linkage_path_crate_and_carried_package(harness, tmp_path):
+    _synthesis(harness, tmp_path, cycle_s=6.0)
+    mechs = _latest(harness, '/fivebar/mechanism', String)
+    harness.add(TrajectoryNode(context=harness.context, parameter_overrides=[
+        Parameter('motor_rate_hz', value=100), Parameter('markers_rate_hz', value=20)]))
+    markers = _latest(harness, '/fivebar/markers', MarkerArray, qos=10)
+    events = _latest(harness, '/fivebar/cycle_event', String, qos=10)
+    wait_for(lambda: markers, 20.0, 'markers')
+    mech = json.loads(mechs[-1].data)['mechanism']
+    path = json.loads(mechs[-1].data)['desired_path']
+    n0, t0 = len(markers), time.monotonic()
+    carried = []
+    wait_for(lambda: len(events) >= 2, 20.0, 'pick and place')
+    rate = (len(markers) - n0) / (time.monotonic() - t0)
+    assert 12.0 <= rate <= 24.0, f'{rate:.1f} Hz'
+    for arr in list(markers):
+        m = _by_ns(arr)
+        assert {m_.header.frame_id for m_ in arr.markers} == {'fivebar'}
+        a, b = (np.array([p.x, p.y]) for p in m[('crank_ab', 0)].points)
+        f, e = (np.array([p.x, p.y]) for p in m[('crank_fe', 0)].points)
+        assert np.hypot(*(b - a)) == pytest.approx(mech['L1'] / 1000, abs=1e-6)  # mm -> m
+        assert np.hypot(*(e - f)) == pytest.approx(mech['L5'] / 1000, abs=1e-6)
+        assert len(m[('coupler_bcd', 0)].points) == 3
+        assert [m[('labels', k)].text for k in range(3)] == ['P', 'M', 'N']
+        assert len(m[('desired_path', 0)].points) == len(path['points_mm'])
+        assert len(m[('key_points', 0)].points) == len(path['key'])
+        carried.append(m[('package', 0)].action == Marker.ADD)
+    assert any(carried) and not all(carried)  # in the cup between the pick and the place only
+    wait_for(lambda: _by_ns(markers[-1])[('packed', 0)].action == Marker.ADD, 2.0, 'the first package in the crate')

@@ -16,6 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
 
 from .rclpy_harness import outside_client, spin_for
 
@@ -54,6 +55,8 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
     from trajectory_msgs.msg import JointTrajectory
     node.create_subscription(JointTrajectory, '/fivebar/joint_trajectory', lambda m: arrivals.append(time.monotonic()),
                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    markers = []
+    node.create_subscription(MarkerArray, '/fivebar/markers', markers.append, 5)
     try:
         assert spin_for(ex, 60.0, lambda: events), 'no cycle event'
         monitor = subprocess.Popen([str(BIN / 'fivebar-monitor'), '--duration', '8', '--plain', '--check'], env=env,
@@ -72,6 +75,10 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
         assert rate >= 0.6 * 500, rate
         assert len(joints) > 100 and np.abs([j.velocity for j in joints[-50:]]).max() > 0
         assert diags and diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
+        # the linkage as the markers draw it, from the fed-back crank angles
+        assert len(markers) > 20, len(markers)
+        drawn = {m.ns for m in markers[-1].markers}
+        assert {'crank_ab', 'crank_fe', 'link_de', 'coupler_bcd', 'desired_path', 'labels', 'crate'} <= drawn, drawn
         out, _ = cell.communicate(timeout=120)
     finally:
         if cell.poll() is None:
@@ -82,9 +89,13 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
     # the SYNC rate packing_cell's view reads from the bridge's diagnostics: the motor rate on the bus
     motor = [float(line.split('| motor ')[1].split(' Hz')[0]) for line in out.splitlines() if '| motor ' in line]
     assert max(motor) >= 490, motor
+    # in the right order: every place right after a pick; P -> M -> P -> N three times over when no
+    # stream-stall stop interrupted a carry (a restart goes back to P and picks again)
     for i, e in enumerate(events):
         if e.startswith('place'):
             assert i > 0 and events[i - 1] == 'pick:P', events
+    if ' 0 stream-stall recoveries' in out:
+        assert events[:12] == ['pick:P', 'place:M', 'pick:P', 'place:N'] * 3, events
 
 
 @pytest.mark.slow

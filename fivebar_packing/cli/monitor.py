@@ -30,6 +30,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -39,6 +40,7 @@ BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
 EXPECTED: tuple[tuple[str, Any, QoSProfile, float], ...] = (
     ('joint_trajectory', JointTrajectory, BEST_EFFORT, 2.0),
     ('joint_states', JointState, BEST_EFFORT, 2.0),
+    ('markers', MarkerArray, QoSProfile(depth=1), 2.0),
     ('cycle_state', String, QoSProfile(depth=10), 2.0),
     ('cycle_event', String, QoSProfile(depth=10), 15.0),
     ('suction', Bool, LATCHED, 0.0),
@@ -90,8 +92,8 @@ class CellMonitor:
             self.seen[topic] = TopicSeen(silent_after)
             if rel == 'joint_trajectory' and not watch_stream:
                 continue
-            # the motor-rate stream is only counted: no need to unpack 500 messages a second
-            raw = msg_type is JointTrajectory and rel == 'joint_trajectory'
+            # the motor-rate stream and the markers are only counted: no need to unpack them
+            raw = rel in ('joint_trajectory', 'markers')
             node.create_subscription(msg_type, topic, self._handler(topic, rel), qos, raw=raw)
 
     def _handler(self, topic: str, rel: str) -> Any:

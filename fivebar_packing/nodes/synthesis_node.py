@@ -1,8 +1,10 @@
 """synthesis_node: holds the mechanism and its crank profile, and resynthesises on request.
 
 Topics (relative names; /fivebar by default):
-  mechanism            std_msgs/String, JSON of the mechanism, metrics, cycle time and packages
-                       per minute. Transient local, depth 1: late subscribers get the current one.
+  mechanism            std_msgs/String, JSON of the mechanism, metrics, cycle time, packages per
+                       minute and the desired path it was made for (desired_path: points_mm,
+                       key, boundary, place_m, place_n). Transient local, depth 1: late
+                       subscribers get the current one.
   crank_profile        trajectory_msgs/JointTrajectory, the whole double cycle (see ros/convert).
                        Transient local, depth 1.
   synthesis/progress   std_msgs/String, "stage k/N" while a resynthesis runs. Reliable, depth 10.
@@ -33,6 +35,7 @@ from ..core import cell
 from ..core.motion import JOINTS, LimitError
 from ..core.paths import shipped_config
 from ..core.points import PointsError, load_points
+from ..core.scene import path_doc
 from ..ros import params as prm
 from ..ros.convert import json_msg, profile_to_msg
 from ..ros.spin import run_node
@@ -166,8 +169,10 @@ class SynthesisNode(Node):
     def _publish(self, doc: dict[str, Any]) -> None:
         profile = cell.doc_profile(doc)
         self.profile_pub.publish(profile_to_msg(profile, self.params.joint_names))
-        self.mechanism_pub.publish(json_msg({k: doc[k] for k in ('source', 'mechanism', 'cycle_s',
-                                                                 'packages_per_minute', 'metrics')}))
+        mech = {k: doc[k] for k in ('source', 'mechanism', 'cycle_s', 'packages_per_minute', 'metrics')}
+        # A state.json from before the path was saved with it: the path of the current request.
+        mech['desired_path'] = doc.get('desired_path') or path_doc(self.params.request().path())
+        self.mechanism_pub.publish(json_msg(mech))
         self._declare_mechanism(doc['mechanism'])
 
     def _declare_mechanism(self, mech: dict[str, Any]) -> None:

@@ -11,6 +11,14 @@ Topics (relative; /fivebar by default):
   suction           out  std_msgs/Bool, true from the pick at P, false from the place at M/N.
                          Transient local, depth 1 (late subscribers learn the current state).
   cycle_state       out  std_msgs/String JSON at 5 Hz: state, cycles, packages placed, crate fill.
+  markers           out  visualization_msgs/MarkerArray at markers_rate_hz (25): the linkage at the
+                         fed-back crank angles (at the setpoints while joint_states is silent), the
+                         desired path with key points and P/M/N, the crate with the packages in it,
+                         the package in the suction cup. Frame markers_frame, the paper's XOY frame
+                         in m (mm / 1000). Reliable, keep-last 1, volatile: a view needs only the
+                         newest, and RViz's default (reliable) subscription matches.
+  mechanism         in   std_msgs/String JSON from synthesis_node (transient local, depth 1):
+                         the mechanism and desired path the markers draw.
   crank_profile     in   transient local, depth 1 (from synthesis_node).
   joint_states      in   sensor_msgs/JointState feedback, used by start.
   can_bridge/state  in   std_msgs/String JSON from can_bridge_node (transient local, depth 1).
@@ -45,16 +53,23 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
 
+from ..core.cell import doc_mechanism
 from ..core.cycle import CellSequencer, CrateConfig, Phase
 from ..core.motion import JOINTS, LimitError, ServoLimits
+from ..core.scene import Scene, doc_path, make_scene
 from ..ros import params as prm
-from ..ros.convert import MessageError, msg_to_profile, setpoints_to_msg
+from ..ros.convert import MessageError, msg_to_profile, scene_markers, scene_static_markers, setpoints_to_msg
 from ..ros.spin import run_node
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+MARKERS_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+# Feedback older than this no longer shows where the cranks are: the markers fall back to setpoints.
+FEEDBACK_FRESH_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -68,6 +83,8 @@ class TrajectoryParams:
     crate_layers: int
     auto_start: bool
     joint_names: tuple[str, ...]
+    markers_rate_hz: int
+    markers_frame: str
 
     @property
     def limits(self) -> ServoLimits:
@@ -86,6 +103,10 @@ class TrajectoryNode(Node):
         prm.int_param(self, 'crate_layers', 5, 1, 100, 'package layers per crate (Table 1: 5)')
         prm.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
         prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
+        prm.int_param(self, 'markers_rate_hz', 25, 0, 30, '/fivebar/markers rate, Hz; 0 = no markers')
+        prm.str_param(self, 'markers_frame', 'fivebar', "markers' frame_id: the paper's XOY frame, in m",
+                      read_only=True)
+        self._markers_timer: Any = None
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._read_parameters())
         self._read_parameters()
@@ -93,6 +114,12 @@ class TrajectoryNode(Node):
         self._lock = threading.Lock()
         self.seq = CellSequencer(self.params.limits, CrateConfig(self.params.crate_rows, self.params.crate_layers))
         self._feedback: tuple[np.ndarray, np.ndarray] | None = None
+        self._feedback_at = -1.0  # monotonic time of the last feedback
+        self._carrying = False  # a package in the suction cup (from pick:P to place:M/N)
+        self._scene: Scene | None = None
+        self._static_markers: list[Any] = []
+        self._mechanism_doc: dict[str, Any] | None = None
+        self._profile_pos: np.ndarray | None = None
         # One clock for setpoints and stamps: the monotonic deadline clock, mapped once to ROS
         # time, so header.stamp is exactly the time the setpoint was computed for.
         self._t0 = time.monotonic()
@@ -102,10 +129,14 @@ class TrajectoryNode(Node):
         self.event_pub = self.create_publisher(String, 'cycle_event', 10)
         self.suction_pub = self.create_publisher(Bool, 'suction', LATCHED)
         self.state_pub = self.create_publisher(String, 'cycle_state', 10)
+        self.markers_pub = self.create_publisher(MarkerArray, 'markers', MARKERS_QOS)
         group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(JointTrajectory, 'crank_profile', self._on_profile, LATCHED, callback_group=group)
         self.create_subscription(JointState, 'joint_states', self._on_feedback, 10, callback_group=group)
         self.create_subscription(String, 'can_bridge/state', self._on_bridge_state, LATCHED, callback_group=group)
+        self._view_group = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(String, 'mechanism', self._on_mechanism, LATCHED, callback_group=self._view_group)
+        self._set_markers_rate()
         self._restart_on_ready = False
         self.create_service(Trigger, 'trajectory/start', self._start, callback_group=group)
         self.create_service(Trigger, 'trajectory/stop', self._stop, callback_group=group)
@@ -128,13 +159,16 @@ class TrajectoryNode(Node):
 
     def _read_parameters(self) -> None:
         v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'max_velocity', 'max_acceleration', 'max_jerk',
-                            'crate_rows', 'crate_layers', 'auto_start', 'joint_names'])
+                            'crate_rows', 'crate_layers', 'auto_start', 'joint_names', 'markers_rate_hz',
+                            'markers_frame'])
         v['joint_names'] = tuple(v['joint_names'])
         self.params = TrajectoryParams(**v)
         if hasattr(self, 'seq'):
             with self._lock:
                 self.seq.limits = self.params.limits
                 self.seq.crate = CrateConfig(self.params.crate_rows, self.params.crate_layers)
+            self._set_markers_rate()
+            self._rebuild_scene()
 
     # -- inputs -------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -153,6 +187,8 @@ class TrajectoryNode(Node):
     def _on_profile(self, msg: JointTrajectory) -> None:
         try:
             profile = msg_to_profile(msg, self.params.joint_names)
+            self._profile_pos = profile.pos
+            self._rebuild_scene()
             with self._lock:
                 self.seq.offer_profile(profile)
                 pending = self.seq.pending
@@ -174,6 +210,51 @@ class TrajectoryNode(Node):
             return
         if np.isfinite(pos).all() and np.isfinite(vel).all():
             self._feedback = (pos, vel)
+            self._feedback_at = time.monotonic()
+
+    # -- the view (/fivebar/markers) ----------------------------------------------------------
+    def _on_mechanism(self, msg: String) -> None:
+        try:
+            doc = json.loads(msg.data)
+            doc_mechanism(doc)
+            doc_path(doc['desired_path'])
+        except (ValueError, KeyError, TypeError) as exc:
+            self.get_logger().warning(f'mechanism message unusable for the markers: {exc!r}')
+            return
+        self._mechanism_doc = doc
+        self._rebuild_scene()
+
+    def _rebuild_scene(self) -> None:
+        doc = self._mechanism_doc
+        if doc is None or not hasattr(self, 'markers_pub'):
+            return
+        scene = make_scene(doc_mechanism(doc), doc_path(doc['desired_path']), self.params.crate_rows,
+                           self._profile_pos)
+        self._static_markers = scene_static_markers(self.params.markers_frame, scene)
+        self._scene = scene
+
+    def _set_markers_rate(self) -> None:
+        """(Re)create the markers timer at markers_rate_hz; none at 0."""
+        if not hasattr(self, '_view_group'):
+            return
+        if self._markers_timer is not None:
+            self.destroy_timer(self._markers_timer)
+            self._markers_timer = None
+        if self.params.markers_rate_hz > 0:
+            self._markers_timer = self.create_timer(1.0 / self.params.markers_rate_hz, self._publish_markers,
+                                                    callback_group=self._view_group)
+
+    def _publish_markers(self) -> None:
+        scene = self._scene
+        if scene is None:
+            return
+        fresh = self._feedback is not None and time.monotonic() - self._feedback_at < FEEDBACK_FRESH_S
+        with self._lock:
+            theta = self._feedback[0] if fresh and self._feedback is not None else \
+                self.seq.setpoint(self._command_time()).pos
+            carrying, in_crate = self._carrying, self.seq.in_crate
+        self.markers_pub.publish(scene_markers(self.get_clock().now().to_msg(), self.params.markers_frame, scene,
+                                               self._static_markers, theta, carrying, in_crate))
 
     def _on_bridge_state(self, msg: String) -> None:
         try:
@@ -265,8 +346,9 @@ class TrajectoryNode(Node):
         try:
             self.traj_pub.publish(setpoints_to_msg(stamp, pos, vel, acc, period, self.params.joint_names))
             for ev in events:
+                self._carrying = ev.startswith('pick')
                 self.event_pub.publish(String(data=ev))
-                self.suction_pub.publish(Bool(data=ev.startswith('pick')))
+                self.suction_pub.publish(Bool(data=self._carrying))
         except Exception as exc:  # a context shut down under the thread
             if self._running:
                 self.get_logger().error(f'setpoint stream: {exc}')
