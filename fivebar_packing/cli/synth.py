@@ -2,6 +2,7 @@
 
   fivebar-synth run --out DIR [--points FILE] [--seed N] [--pop N] [--gens N] [--cycle-s S]
   fivebar-synth evaluate --xA .. --yA .. --L3 .. --L6 .. --alpha .. --beta .. [--points FILE] [--json]
+  fivebar-synth animate --result DIR/result.json --out cycle.gif [--frames N] [--fps N] [--still FILE.png]
 
 Bad input (points file, option values) exits with status 2 and one line naming the problem.
 """
@@ -72,6 +73,16 @@ def _limit(s: str) -> float | None:
     return _float_in(0.0, 100.0, '--vel-std-limit', lo_open=True)(s)
 
 
+def _suffix(suffix: str, what: str) -> Any:
+    def conv(s: str) -> Path:
+        p = Path(s)
+        if p.suffix.lower() != suffix:
+            raise argparse.ArgumentTypeError(f'{what} must name a {suffix} file, got {s!r}')
+        return p
+
+    return conv
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description='Five-bar packing mechanism synthesis (NSGA-II + GRA-C).')
     sub = p.add_subparsers(dest='command', required=True, parser_class=_Parser)
@@ -94,6 +105,14 @@ def build_parser() -> argparse.ArgumentParser:
         ev.add_argument(name, required=True, type=_float_in(-1e6, 1e6, name), help=what)
     ev.add_argument('--points', type=Path)
     ev.add_argument('--json', action='store_true', help='print JSON')
+    an = sub.add_parser('animate', help='GIF of one double cycle P->M->P->N->P of a result (no ROS needed)')
+    an.add_argument('--result', required=True, type=Path, help='result.json written by run')
+    an.add_argument('--out', required=True, type=_suffix('.gif', '--out'),
+                    help='GIF to write (folder created if missing; replaced atomically)')
+    an.add_argument('--frames', type=_int_in(8, 600, '--frames'), default=72, help='frames (default 72)')
+    an.add_argument('--fps', type=_int_in(1, 50, '--fps'), default=12, help='frames per second (default 12)')
+    an.add_argument('--still', type=_suffix('.png', '--still'),
+                    help='also write one representative frame (on the way from P to M) as PNG')
     return p
 
 
@@ -245,11 +264,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_animate(args: argparse.Namespace) -> int:
+    from . import animate
+
+    cycle = animate.as_cycle(args.result, '--result')
+    out = animate.prepare_out(args.out, '.gif', '--out')
+    still = animate.prepare_out(args.still, '.png', '--still') if args.still is not None else None
+    info = animate.render_cycle_gif(cycle, out, fps=args.fps, frames=args.frames)
+    w, h = info.size_px
+    print(f'wrote {info.path} ({info.frames} frames, {w}x{h} px, {info.bytes / 1e6:.2f} MB, {info.seconds:.1f} s)')
+    if still is not None:
+        print(f'wrote {animate.save_still(cycle, still)}')
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if args.command == 'evaluate':
             return _cmd_evaluate(args)
+        if args.command == 'animate':
+            return _cmd_animate(args)
         return _cmd_run(args)
     except (UsageError, PointsError, SynthesisError, ValueError) as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
