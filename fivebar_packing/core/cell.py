@@ -8,6 +8,8 @@ The state file (state_dir/state.json) holds the last good result; it is written 
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 import tempfile
 import traceback
@@ -23,11 +25,15 @@ from .kinematics import Mechanism
 from .motion import CycleEvent, CycleProfile, ServoLimits, check_profile
 from .pipeline import cycle_profile, profile_for_mechanism, synthesize
 from .points import DesiredPath, PointsError, default_points_file, load_points
+from .scene import path_doc
 from .synthesis import SynthesisError, SynthesisSettings
 from .timescale import packages_per_minute, time_optimal
 
 STATE_VERSION = 1
 MECH_KEYS = ('xA', 'yA', 'L1', 'L2', 'L3', 'L4', 'L5', 'L6', 'alpha', 'beta')
+# What the synthesis node publishes from a state (a file without one of these would crash its start).
+STATE_KEYS = ('source', 'mechanism', 'cycle_s', 'packages_per_minute', 'metrics', 'profile')
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -69,9 +75,9 @@ def _cell_profile(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe:
 
 
 def state_doc(mech: Mechanism, branch_ab: int, branch_fe: int, profile: CycleProfile, metrics: dict[str, Any],
-              source: str) -> dict[str, Any]:
+              source: str, path: DesiredPath) -> dict[str, Any]:
     return dict(
-        version=STATE_VERSION, source=source,
+        version=STATE_VERSION, source=source, desired_path=path_doc(path),
         mechanism=dict(asdict(mech), branch_ab=branch_ab, branch_fe=branch_fe, total_length=mech.total_length),
         cycle_s=profile.cycle_s, packages_per_minute=packages_per_minute(profile),
         metrics={k: v for k, v in metrics.items() if k != 'point_error_mm'},
@@ -100,15 +106,16 @@ def run_request(req: CellRequest, progress: Any = None) -> dict[str, Any]:
         progress('cell profile', 0, 1)
     profile, metrics = _cell_profile(path, res.mechanism, res.branch_ab, res.branch_fe, req)
     metrics['selection_metrics'] = {k: res.metrics[k] for k in ('rmse_mm', 'requirements_met', 'total_length_mm')}
-    return state_doc(res.mechanism, res.branch_ab, res.branch_fe, profile, metrics, 'synthesis')
+    return state_doc(res.mechanism, res.branch_ab, res.branch_fe, profile, metrics, 'synthesis', path)
 
 
 def paper_state(req: CellRequest, mechanism_file: Path) -> dict[str, Any]:
     """The shipped mechanism (Table 11) with its cell profile, computed now."""
     doc = yaml.safe_load(mechanism_file.read_text())['mechanism']
     mech = Mechanism(**{k: float(doc[k]) for k in MECH_KEYS}, assembly=int(doc['assembly']))
-    profile, metrics = _cell_profile(req.path(), mech, int(doc['branch_ab']), int(doc['branch_fe']), req)
-    return state_doc(mech, int(doc['branch_ab']), int(doc['branch_fe']), profile, metrics, 'paper Table 11')
+    path = req.path()
+    profile, metrics = _cell_profile(path, mech, int(doc['branch_ab']), int(doc['branch_fe']), req)
+    return state_doc(mech, int(doc['branch_ab']), int(doc['branch_fe']), profile, metrics, 'paper Table 11', path)
 
 
 def save_state(state_dir: Path, doc: dict[str, Any]) -> Path:
@@ -129,16 +136,30 @@ def save_state(state_dir: Path, doc: dict[str, Any]) -> Path:
 
 
 def load_state(state_dir: Path) -> dict[str, Any] | None:
-    """The last good state, or None when there is none or it cannot be used."""
+    """The last good state, or None when there is none or it cannot be used.
+
+    Only state.json is read, never a temporary of an interrupted write. Why an existing file
+    cannot be used is logged as a warning (Python logging: stderr unless configured).
+    """
     f = state_dir / 'state.json'
     try:
         doc = json.loads(f.read_text())
+        if not isinstance(doc, dict):
+            raise TypeError(f'not a JSON object but {type(doc).__name__}')
         if doc.get('version') != STATE_VERSION:
-            return None
+            raise ValueError(f"version {doc.get('version')!r}, expected {STATE_VERSION}")
+        missing = [k for k in STATE_KEYS if k not in doc]
+        if missing:
+            raise KeyError(f'missing {", ".join(missing)}')
         doc_profile(doc)
-        doc_mechanism(doc)
+        mech = doc_mechanism(doc)
+        if not all(math.isfinite(getattr(mech, k)) for k in MECH_KEYS):
+            raise ValueError('mechanism holds NaN or inf')
         return doc
-    except (OSError, ValueError, KeyError, TypeError):
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
+        _log.warning('%s unusable, ignored (%s: %s)', f, type(exc).__name__, exc)
         return None
 
 
