@@ -162,6 +162,9 @@ class BusStats:
     missed_syncs: int = 0
     starved_periods: int = 0  # periods run on past the look-ahead (starve_grace_s)
     period_errors: deque[float] = field(default_factory=lambda: deque(maxlen=5000))
+    # Per RPDO while following: SYNC time minus the stamp of the newest setpoint window (s), how
+    # old the setpoint information on the bus is.
+    setpoint_ages: deque[float] = field(default_factory=lambda: deque(maxlen=5000))
     window_t: float = field(default_factory=time.monotonic)
     window_bits: int = 0
     load: float = 0.0
@@ -593,6 +596,7 @@ class CanBridge:
         if self.state != BridgeState.FOLLOWING or self._window is None:
             return
         s = self._window.sample(t_bus)
+        self.stats.setpoint_ages.append(t_bus - self._window.stamp)
         if s is not None:
             for a, q in zip(self.axes, s[0], strict=True):
                 a.target = float(q)
@@ -749,6 +753,9 @@ class CanBridge:
             errs = sorted(st.period_errors)
             doc['bus_load'] = self.bus_load()
             doc['sync_p99_late_ms'] = errs[int(0.99 * (len(errs) - 1))] * 1e3 if errs else 0.0
+            ages = sorted(st.setpoint_ages)
+            for q in (50, 99):
+                doc[f'setpoint_age_p{q}_ms'] = ages[int(q / 100 * (len(ages) - 1))] * 1e3 if ages else 0.0
         return doc
 
     # -- shutdown -----------------------------------------------------------------------------

@@ -269,7 +269,9 @@ class CanBridgeNode(Node):
         keys = ('frames', 'error_frames', 'syncs', 'late_syncs', 'missed_syncs', 'starved_periods', 'realtime')
         values: dict[str, Any] = {'state': state, 'interface': self.cfg.interface, 'channel': self.cfg.channel,
                                   'bitrate': self.cfg.bitrate, 'bus_load': f"{st.get('bus_load', 0.0):.4f}",
-                                  'sync_p99_late_ms': f"{st.get('sync_p99_late_ms', 0.0):.3f}"}
+                                  'sync_p99_late_ms': f"{st.get('sync_p99_late_ms', 0.0):.3f}",
+                                  'setpoint_age_p50_ms': f"{st.get('setpoint_age_p50_ms', 0.0):.3f}",
+                                  'setpoint_age_p99_ms': f"{st.get('setpoint_age_p99_ms', 0.0):.3f}"}
         values.update({k: st.get(k, 0) for k in keys})
         t_mark, n_mark = self._stream_mark
         now = time.monotonic()

@@ -1,0 +1,138 @@
+"""The packing cell in simulation at several motor rates: stream, bus timing and CPU.
+
+For each rate it starts `packing_cell` (as the README's run command does, with motor_rate_hz
+set on trajectory_node and can_bridge_node), waits until the cell cycles, and then for
+--duration seconds records, from this separate process:
+  * /fivebar/joint_trajectory: achieved rate, p50/p99/max period error (source timestamps and
+    arrival times);
+  * the CAN log of the same stretch: SYNC period error, missed periods, RPDOs missing or late,
+    estimated bus load at 1 Mbit/s (worst-case bit stuffing) and the rate that would fill it;
+  * the bridge's diagnostics: setpoint age at the RPDO (SYNC time - newest setpoint stamp);
+  * CPU use of the whole packing_cell process tree (100 % = one core).
+Prints a table and writes bench/results/cell.json.
+
+  .venv/bin/python bench/cell_bench.py [--rates 250 500 1000] [--duration 30]
+  .venv/bin/python bench/cell_bench.py --rates 500 --duration 600 --soak   # the 10-minute soak
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(200 + os.getpid() % 30))
+
+from fivebar_packing.canbus.logstats import bus_timing, read_log  # noqa: E402
+from fivebar_packing.cli.probe import CellProbe, tree_usage  # noqa: E402
+
+
+def measure(rate: int, duration: float, workdir: Path, soak: bool = False) -> dict:
+    log = workdir / f'can_{rate}.log'
+    cmd = [str(BIN / 'packing_cell'), '--plain', '--log-dir', str(workdir / f'logs_{rate}'), '--ros-args',
+           '-p', f'motor_rate_hz:={rate}', '-p', f'can_log_file:={log}', '-p', f'state_dir:={workdir / "state"}']
+    cell = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    probe = CellProbe()
+    try:
+        probe.wait(lambda r: r.events, 90.0, f'{rate} Hz: first cycle event')
+        time.sleep(2.0)
+        cpu0, rss0 = tree_usage(cell.pid)
+        bus0 = probe.bus_values()
+        t0, w0 = time.monotonic(), time.time()
+        rss = [(0.0, rss0)]
+        while time.monotonic() - t0 < duration:
+            time.sleep(min(5.0, duration))
+            rss.append((time.monotonic() - t0, tree_usage(cell.pid)[1]))
+        t1, w1 = time.monotonic(), time.time()
+        cpu1, _ = tree_usage(cell.pid)
+        bus1 = probe.bus_values()
+        stream = probe.stream_stats(t0, t1, 1.0 / rate)
+        events = [e for t, e in probe.rec.events if t0 <= t <= t1]
+        before = [s for t, s in probe.rec.states if t <= t0]
+        after = [s for t, s in probe.rec.states if t >= t1]
+        follow = [f for t, f in probe.rec.following if t0 <= t <= t1]
+        faults = [b for t, b in probe.rec.bridge if t0 <= t <= t1 and b.get('state') == 'fault']
+    finally:
+        probe.close()
+        if cell.poll() is None:
+            os.killpg(cell.pid, signal.SIGINT)
+        cell.communicate(timeout=30)
+    bus = bus_timing(read_log(log), 1.0 / rate, (0x201, 0x202), t0=w0, t1=w1)
+    row = dict(rate_hz=rate, duration_s=t1 - t0, stream=stream.__dict__, bus=bus.as_dict(),
+               setpoint_age_p50_ms=float(bus1.get('setpoint_age_p50_ms', 'nan')),
+               setpoint_age_p99_ms=float(bus1.get('setpoint_age_p99_ms', 'nan')),
+               missed_syncs_loop=int(bus1.get('missed_syncs', 0)) - int(bus0.get('missed_syncs', 0)),
+               late_syncs_loop=int(bus1.get('late_syncs', 0)) - int(bus0.get('late_syncs', 0)),
+               realtime=bus1.get('realtime', ''), cpu_percent=100.0 * (cpu1 - cpu0) / (t1 - t0),
+               rss_start_mb=rss[0][1] / 2**20, rss_end_mb=rss[-1][1] / 2**20,
+               pick_place_events=len(events), bridge_faults=[f.get('reason', '') for f in faults],
+               exit_code=cell.returncode)
+    if soak:
+        # counters against events: each place event is one package; the cycle_state counters
+        # must move by exactly as many
+        placed = sum(e.startswith('place') for e in events)
+        first = before[-1] if before else {}
+        last = after[0] if after else {}
+        row.update(places_seen=placed, following_error_max_first_minute=max(follow[: len(follow) // 10] or [0.0]),
+                   following_error_max_last_minute=max(follow[-(len(follow) // 10):] or [0.0]),
+                   packages_counter_start=first.get('packages_placed'),
+                   packages_counter_end=last.get('packages_placed'),
+                   rss_samples_mb=[(round(t, 1), r / 2**20) for t, r in rss])
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--rates', type=int, nargs='+', default=[250, 500, 1000])
+    ap.add_argument('--duration', type=float, default=30.0, help='seconds measured per rate')
+    ap.add_argument('--soak', action='store_true', help='also record counters, following error and memory')
+    ap.add_argument('--out', type=Path, default=ROOT / 'bench' / 'results' / 'cell.json')
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix='fivebar_bench_') as tmp:
+        for rate in args.rates:
+            rows.append(measure(rate, args.duration, Path(tmp), soak=args.soak))
+            print_row(rows[-1])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(dict(machine=machine(), rows=rows), indent=1))
+    print(table(rows))
+
+
+def machine() -> str:
+    cpu = next((line.split(':', 1)[1].strip() for line in Path('/proc/cpuinfo').read_text().splitlines()
+                if line.startswith('model name')), platform.processor())
+    return f'{platform.platform()}, {os.cpu_count()} cores ({cpu}), Python {platform.python_version()}'
+
+
+def print_row(r: dict) -> None:
+    print(f"{r['rate_hz']} Hz: {json.dumps(r)}", flush=True)
+
+
+def table(rows: list[dict]) -> str:
+    head = ('| rate | stream rate | stream p50/p99/max (ms) | SYNC p50/p99/max (ms) | missed periods | '
+            'RPDO missing/late | setpoint age p50/p99 (ms) | bus load | bus limit | CPU |')
+    lines = [head, '|' + '---|' * (head.count('|') - 1)]
+    for r in rows:
+        s, b = r['stream'], r['bus']
+        lines.append(
+            f"| {r['rate_hz']} Hz | {s['rate_hz']:.1f} Hz | {s['source_p50_ms']:.3f} / {s['source_p99_ms']:.3f} / "
+            f"{s['source_max_ms']:.2f} | {b['period_error_p50_ms']:.3f} / {b['period_error_p99_ms']:.3f} / "
+            f"{b['period_error_max_ms']:.2f} | {b['missed_periods']} in {b['syncs']} | {b['rpdo_missing']} / "
+            f"{b['rpdo_late']} | {r['setpoint_age_p50_ms']:.2f} / {r['setpoint_age_p99_ms']:.2f} | "
+            f"{100 * b['bus_load']:.1f} % | {b['max_rate_hz']:.0f} Hz | {r['cpu_percent']:.0f} % |")
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    main()
