@@ -1,6 +1,6 @@
 # Parameters of can_bridge_node (ros2 run fivebar_packing can_bridge_node --ros-args --params-file ...).
 # Units: rad, rad/s, rad/s^2, s, Hz; write doubles with a decimal point (ROS types are strict).
-# Simulation (default here): simulated CiA 402 drives on python-can's virtual bus in this process.
+# Simulation (default here): simulated CiA 402 drives on python-can's virtual bus, in the CAN loop's process.
 # Real cell: simulate: false, interface: socketcan, channel: can0 (1 Mbit/s), and the calibration.
 /**/can_bridge_node:
   ros__parameters:

@@ -89,7 +89,9 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     try:
         bridge.open()
     except BringUpError as exc:
-        send(('state', 'fault', f'bring-up failed: {exc}', []))
+        # BringUpError's text already says which step failed ('bring-up failed: ...' or the step)
+        text = str(exc)
+        send(('state', 'fault', text if text.startswith('bring-up failed') else f'bring-up failed: {text}', []))
     try:
         while True:
             try:

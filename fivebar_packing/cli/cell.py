@@ -187,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"packing_cell: recovering (simulation) from: {snap['last_fault']}", flush=True)
                 else:
                     fault_since = None
-                if snap['state'] == 'paused':  # a full crate: the simulated operator swaps it
+                # A full crate: in simulation the simulated operator swaps it; on a real cell a
+                # person does, and calls trajectory/resume.
+                if simulated and snap['state'] == 'paused':
                     full_since = full_since or time.monotonic()
                     if time.monotonic() - full_since >= args.crate_swap_s and resume_client.service_is_ready():
                         resume_client.call_async(Trigger.Request())
