@@ -52,7 +52,8 @@ class Streamer:
 
     def _run(self):
         while self.running:
-            self.bridge.submit(self.window(time.time()))
+            self.last_submit = time.time()
+            self.bridge.submit(self.window(self.last_submit))
             time.sleep(1.0 / RATE)
 
     def stop(self):
@@ -74,8 +75,8 @@ def make(channel, tmp_path=None, drives=True, **cfg):
 
 
 @pytest.fixture
-def running(channel):
-    bridge, sim = make(channel)
+def running(channel, tmp_path):
+    bridge, sim = make(channel, tmp_path)
     bridge.open()
     streamer = Streamer(bridge, [a.position for a in bridge.axes])
     wait_until(lambda: bridge.state == BridgeState.FOLLOWING, 2.0, 'following')
@@ -183,6 +184,9 @@ def _inject(kind, sim, bridge, joint):
     if kind == 'emcy':
         drive.set_fault(True)
         return lambda: drive.set_fault(False), ('EMCY', joint)
+    if kind == 'statusword':
+        drive.set_fault(True, emcy=False)  # the fault bit alone: an EMCY lost on the bus
+        return lambda: drive.set_fault(False), ('reports a fault (statusword', joint)
     if kind == 'heartbeat':
         drive.drop_heartbeat(True)
         return lambda: drive.drop_heartbeat(False), ('heartbeat timeout', joint)
@@ -206,10 +210,67 @@ def _assert_stops_both_and_holds(bridge, sim, reason_words):
     assert {n: d.pos for n, d in sim.drives.items()} == held
 
 
+QUICK_STOP_RPDO = Command.QUICK_STOP.to_bytes(2, 'little')
+
+
+def _fault_time(frames, kind, cal, t_inject, cfg):
+    """When the fault became visible on the bus (log clock), by the bridge's own definition."""
+    nid = cal.node_id
+    after = [m for m in frames if m.timestamp >= t_inject]
+    if kind == 'emcy':
+        return next(m.timestamp for m in after if m.arbitration_id == 0x80 + nid)
+    if kind == 'statusword':
+        return next(m.timestamp for m in after if m.arbitration_id == 0x180 + nid and m.data[0] & 0x08)
+    if kind == 'heartbeat':
+        last = max(m.timestamp for m in frames if m.arbitration_id == 0x700 + nid and m.timestamp < t_inject + 0.2)
+        return last + cfg.heartbeat_timeout_s
+    if kind == 'tpdo':  # the SYNC at which the count of SYNCs without TPDO1 passes the limit
+        last = max(m.timestamp for m in frames if m.arbitration_id == 0x180 + nid and m.timestamp < t_inject + 0.1)
+        syncs = [m.timestamp for m in frames if m.arbitration_id == 0x80 and m.timestamp > last]
+        return syncs[max(2, round(cfg.feedback_timeout_s / cfg.period))]
+    if kind == 'following':
+        # As the bridge checks it at the start of each period: the target it sent last against the
+        # newest TPDO1 position; the fault is visible from that TPDO1 on. Or the drive's own
+        # following-error EMCY (0x8611, window 0x6065 = the same limit), whichever comes first.
+        target, tpdo = None, None
+        for m in after:
+            if m.arbitration_id == 0x80 + nid:
+                return m.timestamp
+            if m.arbitration_id == 0x180 + nid:
+                tpdo = m
+            elif m.arbitration_id == 0x200 + nid:
+                if target is not None and tpdo is not None:
+                    actual = cal.to_rad(int.from_bytes(bytes(tpdo.data[2:6]), 'little', signed=True), near=target)
+                    # the bus carries whole counts (the target rounded by at most half of one), the
+                    # bridge compares its unrounded target
+                    if abs(target - actual) > cfg.following_error_limit - 0.5 / abs(cal.counts_per_rad):
+                        return tpdo.timestamp
+                target = cal.to_rad(int.from_bytes(bytes(m.data[2:6]), 'little', signed=True))
+    raise AssertionError(f'no {kind} fault visible in the log')
+
+
+def _assert_both_stopped_within_two_periods(bridge, t_fault, what):
+    """Both drives get the quick-stop controlword within 2 motor periods of the fault (CAN log):
+    in the first or second RPDO of each drive after the frame that showed the fault. Counted in
+    the loop's periods, so the timing jitter of a busy test machine does not count twice; the
+    time is printed."""
+    bridge.close()
+    frames = list(can.LogReader(bridge.cfg.can_log_file))
+    delays, slots = [], []
+    for cal in bridge.cfg.joints:
+        rpdos = [m for m in frames if m.arbitration_id == 0x200 + cal.node_id and m.timestamp >= t_fault]
+        k = next(i for i, m in enumerate(rpdos) if bytes(m.data[:2]) == QUICK_STOP_RPDO)
+        slots.append(k + 1)
+        delays.append(rpdos[k].timestamp - t_fault)
+    print(f'{what}: quick stop on both axes {max(delays) * 1e3:.2f} ms after the fault, in RPDO period {max(slots)}')
+    assert max(slots) <= 2, (what, slots, delays)
+
+
 @pytest.mark.parametrize('joint', ['crank_ab', 'crank_fe'])
-@pytest.mark.parametrize('kind', ['emcy', 'heartbeat', 'tpdo', 'following'])
+@pytest.mark.parametrize('kind', ['emcy', 'statusword', 'heartbeat', 'tpdo', 'following'])
 def test_a_fault_on_one_axis_stops_both_until_recover(running, kind, joint):
     bridge, sim, streamer = running
+    t_inject = time.time()
     clear, words = _inject(kind, sim, bridge, joint)
     _assert_stops_both_and_holds(bridge, sim, words)
     if kind != 'following':
@@ -230,13 +291,23 @@ def test_a_fault_on_one_axis_stops_both_until_recover(running, kind, joint):
         assert any(abs(d.vel) > 0 for d in sim.drives.values())
     finally:
         restart.stop()
+    cal = next(c for c in bridge.cfg.joints if c.name == joint)
+    bridge.close()
+    frames = list(can.LogReader(bridge.cfg.can_log_file))
+    _assert_both_stopped_within_two_periods(bridge, _fault_time(frames, kind, cal, t_inject, bridge.cfg),
+                                            f'{kind} on {joint}')
 
 
 def test_error_frame_faults(running):
     bridge, sim, _ = running
+    t_inject = time.time()
     sim.send_error_frame()
     _assert_stops_both_and_holds(bridge, sim, ['error frame'])
     assert bridge.stats.error_frames == 1
+    bridge.close()
+    t_fault = next(m.timestamp for m in can.LogReader(bridge.cfg.can_log_file)
+                   if m.is_error_frame and m.timestamp >= t_inject - 0.01)
+    _assert_both_stopped_within_two_periods(bridge, t_fault, 'error frame')
 
 
 def test_send_failure_faults(running):
@@ -247,21 +318,25 @@ def test_send_failure_faults(running):
 
     def failing(msg, timeout=None):
         if not failed:
-            failed.append(msg)
+            failed.append(time.time())
             raise can.CanOperationError('transmit buffer full')
         return real_send(msg, timeout)
     bus.send = failing
     _assert_stops_both_and_holds(bridge, sim, ['CAN send failure', 'transmit buffer full'])
+    _assert_both_stopped_within_two_periods(bridge, failed[0], 'send failure')
 
 
 def test_a_stream_that_stops_while_moving_quick_stops_both(running):
     bridge, sim, streamer = running
     streamer.stop()
     t0 = time.monotonic()
+    last_end = streamer.window(streamer.last_submit).end
     wait_until(lambda: bridge.state == BridgeState.FAULT, 1.0, 'starved')
     assert time.monotonic() - t0 <= bridge.cfg.watchdog_s
     assert all(a.controlword == Command.QUICK_STOP for a in bridge.axes)
     _assert_stops_both_and_holds(bridge, sim, ['starved while moving'])
+    # the stream is lost once the look-ahead and the grace after it have run out
+    _assert_both_stopped_within_two_periods(bridge, last_end + bridge.cfg.starve_grace_s, 'stream loss')
 
 
 class _Still(Streamer):

@@ -26,7 +26,7 @@ from typing import Any
 from ..core.drive import SetpointWindow
 from .bridge import BridgeConfig, BringUpError, CanBridge
 
-FAULT_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo')
+FAULT_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'set_lag')
 
 
 @dataclass(frozen=True)

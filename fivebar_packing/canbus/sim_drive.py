@@ -7,8 +7,8 @@ machine, and in CSP takes the target of its RPDO at each SYNC through a first-or
 0x1A00.. . Quick stop and the fault reaction ramp down at 0x6085. A following error beyond the
 0x6065 window for longer than 0x6066 faults the drive (EMCY 0x8611).
 
-Fault injection for tests and the sim services: `set_fault`, `drop_heartbeat`, `delay_tpdo`,
-`silence_tpdo`, and `SimulatedDrives.send_error_frame`.
+Fault injection for tests and the sim services: `set_fault` (with or without EMCY), `set_lag`,
+`drop_heartbeat`, `delay_tpdo`, `silence_tpdo`, and `SimulatedDrives.send_error_frame`.
 """
 
 from __future__ import annotations
@@ -221,18 +221,20 @@ class SimulatedDrive:
         if self._t - self._ferr_since >= self._ferr_timeout:
             self._raise(EMCY_FOLLOWING_ERROR)
 
-    def _raise(self, code: int) -> None:
+    def _raise(self, code: int, emcy: bool = True) -> None:
         self.sm.fault()
         self.node.data_store.setdefault(0x1001, {})[0] = bytes([0x01])
-        self.node.emcy.send(code, 0x01)
+        if emcy:
+            self.node.emcy.send(code, 0x01)
 
     # -- fault injection ----------------------------------------------------------------------
-    def set_fault(self, on: bool) -> None:
-        """Raise (EMCY 0x1000 and the fault bit) or clear a drive fault; clearing still needs a
+    def set_fault(self, on: bool, emcy: bool = True) -> None:
+        """Raise (EMCY 0x1000 and the fault bit; with emcy=False the statusword fault bit
+        alone, as a drive whose EMCY is lost) or clear a drive fault; clearing still needs a
         fault reset from the master."""
         with self._lock:
             if on:
-                self._raise(EMCY_GENERIC)
+                self._raise(EMCY_GENERIC, emcy)
             else:
                 self.sm.fault_active = False
                 self._ferr_since = None
@@ -245,6 +247,10 @@ class SimulatedDrive:
             self.node.nmt.stop_heartbeat()
         else:
             self.node.nmt.start_heartbeat(self._value(0x1017))
+
+    def set_lag(self, seconds: float) -> None:
+        """The motor's first-order lag, s: a large one and it no longer keeps up (following error)."""
+        self.lag_s = max(1e-4, float(seconds))
 
     def delay_tpdo(self, seconds: float) -> None:
         self.tpdo_delay_s = max(0.0, float(seconds))

@@ -63,7 +63,8 @@ class CanBridgeNode(Node):
                       read_only=True)
         prm.str_param(self, 'channel', 'can0', 'CAN channel (socketcan: can0)', read_only=True)
         prm.int_param(self, 'bitrate', 1_000_000, 10_000, 1_000_000, 'bus bitrate, bit/s', read_only=True)
-        prm.bool_param(self, 'simulate', True, 'simulated drives on the virtual bus, in the CAN loop process', read_only=True)
+        prm.bool_param(self, 'simulate', True, 'simulated drives on the virtual bus, in the CAN loop process',
+                       read_only=True)
         prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'SYNC rate, Hz', read_only=True)
         for axis, node_id, direction in (('crank_ab', 1, 1), ('crank_fe', 2, 1)):
             prm.int_param(self, f'{axis}.node_id', node_id, 1, 127, f'{axis}: CANopen node id', read_only=True)
@@ -81,7 +82,8 @@ class CanBridgeNode(Node):
         prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'refuse setpoints accelerating more, rad/s^2')
         prm.float_param(self, 'quick_stop_deceleration', 80.0, 0.1, 1e5, 'drive quick stop ramp (0x6085), rad/s^2',
                         read_only=True)
-        prm.float_param(self, 'watchdog_s', 0.1, 0.002, 10.0, 'no fresh setpoint within this: quick stop if moving, hold at rest, s')
+        prm.float_param(self, 'watchdog_s', 0.1, 0.002, 10.0,
+                        'no fresh setpoint within this: quick stop if moving, hold at rest, s')
         prm.float_param(self, 'following_error_limit', 0.2, 0.001, 10.0, 'fault above this following error, rad')
         prm.float_param(self, 'heartbeat_period_s', 0.1, 0.01, 10.0, 'drive heartbeat producer time (0x1017), s',
                         read_only=True)

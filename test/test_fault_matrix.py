@@ -1,0 +1,95 @@
+"""The fault matrix over ROS: the three nodes in-process (the CAN loop and the simulated drives in
+the bridge's child process). For each fault on each axis: both axes stop, /diagnostics names the
+cause and the axis, nothing moves until recover, recover fails while the cause is there, and after
+the cause is gone recover resumes cycling (new pick/place events). The stop within two motor
+periods is timed from the CAN log in test_can_bridge.py; a stream loss over ROS is
+test_can_processes.py's (the trajectory process stopped with SIGSTOP).
+"""
+
+import json
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
+from fivebar_packing.nodes.trajectory_node import TrajectoryNode
+
+from .rclpy_harness import Harness, wait_for
+from .test_nodes import LATCHED, _synthesis
+
+RATE = 100  # Hz: in one test process with the nodes and the probes, a low rate keeps timing slack
+
+# (injection in the simulated drive, its arguments, the undo, words the fault reason must hold)
+FAULTS = {
+    'emcy': (('set_fault', True), ('set_fault', False), 'EMCY'),
+    'statusword': (('set_fault', True, False), ('set_fault', False), 'reports a fault (statusword'),
+    'heartbeat': (('drop_heartbeat', True), ('drop_heartbeat', False), 'heartbeat timeout'),
+    'tpdo': (('silence_tpdo', True), ('silence_tpdo', False), 'TPDO silence'),
+    'following': (('set_lag', 5.0), ('set_lag', 0.004), 'following error'),
+}
+
+
+@pytest.fixture(scope='module')
+def cell(tmp_path_factory):
+    h = Harness()
+    _synthesis(h, tmp_path_factory.mktemp('state'), cycle_s=6.0)
+    h.add(TrajectoryNode(context=h.context, parameter_overrides=[
+        Parameter('motor_rate_hz', value=RATE), Parameter('lookahead_s', value=0.1),
+        Parameter('markers_rate_hz', value=0)]))
+    bridge = h.add(CanBridgeNode(context=h.context, parameter_overrides=[
+        Parameter('channel', value='fault_matrix'), Parameter('motor_rate_hz', value=RATE),
+        Parameter('can_log_file', value=str(tmp_path_factory.mktemp('log') / 'can.log'))]))
+    probe = h.probe('operator')
+    rec = dict(states=[], diags=[], joints=[], events=[])
+    probe.create_subscription(String, '/fivebar/can_bridge/state', lambda m: rec['states'].append(json.loads(m.data)),
+                              LATCHED)
+    probe.create_subscription(DiagnosticArray, '/diagnostics', rec['diags'].append, 10)
+    probe.create_subscription(JointState, '/fivebar/joint_states', rec['joints'].append, 50)
+    probe.create_subscription(String, '/fivebar/cycle_event', lambda m: rec['events'].append(m.data), 50)
+    wait_for(lambda: len(rec['events']) >= 2, 60.0, 'cycling')
+    yield h, bridge, probe, rec
+    h.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('joint', ['crank_ab', 'crank_fe'])
+@pytest.mark.parametrize('kind', list(FAULTS))
+def test_each_fault_stops_both_names_the_cause_and_recover_resumes_cycling(cell, kind, joint):
+    h, bridge, probe, rec = cell
+    inject, undo, words = FAULTS[kind]
+    wait_for(lambda: rec['states'][-1]['state'] == 'following', 30.0, 'following before the fault')
+    n_events = len(rec['events'])
+    wait_for(lambda: len(rec['events']) > n_events, 10.0, 'moving through the cycle')
+    ok, text = bridge.bridge.sim(joint, *inject)
+    assert ok, text
+    wait_for(lambda: rec['states'][-1]['state'] == 'fault', 5.0, f'{kind} fault')
+    reason = rec['states'][-1]['reason']
+    assert words in reason and joint in reason, reason
+    # diagnostics name the cause and the axis
+    wait_for(lambda: rec['diags'] and rec['diags'][-1].status[0].level == DiagnosticStatus.ERROR, 5.0, 'ERROR')
+    assert words in rec['diags'][-1].status[0].message and joint in rec['diags'][-1].status[0].message
+    # both axes at rest, and nothing moves until recover (the trajectory holds, the stream goes on)
+    time.sleep(0.6)
+    n_joints, n_events = len(rec['joints']), len(rec['events'])
+    time.sleep(1.0)
+    held = [js for js in rec['joints'][n_joints:] if js.position]
+    if kind not in ('heartbeat', 'tpdo'):  # a silent drive reports nothing; its peer still does
+        assert held, 'no joint_states while held'
+        assert np.ptp([js.position for js in held], axis=0).max() < 1e-6
+    assert len(rec['events']) == n_events
+    if kind != 'following':  # a following error is gone once the cranks stopped
+        still = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
+        assert not still.success and joint in still.message, still.message
+    ok, text = bridge.bridge.sim(joint, *undo)
+    assert ok, text
+    res = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
+    assert res.success, res.message
+    wait_for(lambda: rec['states'][-1]['state'] == 'following', 20.0, 'following after recover')
+    wait_for(lambda: len(rec['events']) > n_events, 20.0, 'cycling again after recover')
+    wait_for(lambda: rec['diags'][-1].status[0].level == DiagnosticStatus.OK, 5.0, 'diagnostics OK again')
