@@ -19,6 +19,7 @@
   ros__parameters:
     motor_rate_hz: 500       # setpoint rate (50..1000), read-only after start
     lookahead_s: 0.02        # look-ahead points in each message
+    lookahead_stride: 1      # motor periods between look-ahead points
     max_velocity: 6.0        # refuse profiles beyond these; start/stop moves keep within them
     max_acceleration: 40.0
     max_jerk: 5000.0

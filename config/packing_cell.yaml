@@ -22,6 +22,8 @@
     motor_rate_hz: 500       # setpoint rate (50..1000), read-only after start
     lookahead_s: 0.1         # look-ahead in each message (node default 0.02): rides out a 100 ms stall of the
                              # stream path, seen on a loaded 2-core machine with 20 and 40 ms look-aheads
+    lookahead_stride: 5      # a look-ahead point every 5 periods (10 ms at 500 Hz): 11 points, not 51; the
+                             # bridge interpolates between them
     max_velocity: 6.0        # refuse profiles beyond these; start/stop moves keep within them
     max_acceleration: 40.0
     max_jerk: 5000.0

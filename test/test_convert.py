@@ -1,11 +1,13 @@
 """Serialized setpoint messages to checked windows (ros/convert.py)."""
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rclpy.serialization import serialize_message
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from fivebar_packing.core.drive import JointLimits, SetpointError
-from fivebar_packing.ros.convert import peek_stamp, raw_to_window
+from fivebar_packing.ros.convert import MessageError, msg_to_profile, peek_stamp, raw_to_profile, raw_to_window
 
 NAMES = ('crank_ab', 'crank_fe')
 
@@ -30,3 +32,53 @@ def test_unreadable_bytes_are_a_refusal_not_a_crash():
     assert peek_stamp(b'\x01\x00') is None
     with pytest.raises(SetpointError, match='unreadable message'):
         raw_to_window(b'\x00\x01\x00\x00garbage', NAMES, JointLimits())
+
+
+# -- raw_to_profile: the crank profile read from CDR, as msg_to_profile reads the message ---------
+finite = st.floats(-1e6, 1e6, allow_nan=False)
+EFFORTS = [[], [], [1.0, 0.3], [2.0, 0.2], [3.0, 0.0], [7.0, 1.0]]  # no event, pick/place events, a bad code
+
+
+@st.composite
+def _trajectories(draw):
+    n = draw(st.integers(0, 12))
+    msg = JointTrajectory(joint_names=draw(st.sampled_from([['crank_ab', 'crank_fe'], ['crank_ab'], ['a', 'bé']])))
+    msg.header.frame_id = draw(st.text(max_size=5))
+    msg.header.stamp.sec = draw(st.integers(-2**31, 2**31 - 1))
+    t = 0.0
+    for _ in range(n):
+        t += draw(st.floats(1e-3, 1.0))
+        size = draw(st.sampled_from([2, 2, 2, 1, 0, 3]))
+        pt = JointTrajectoryPoint(positions=draw(st.lists(finite, min_size=size, max_size=size)),
+                                  velocities=draw(st.lists(finite, min_size=2, max_size=2)),
+                                  accelerations=draw(st.lists(finite, min_size=2, max_size=2)),
+                                  effort=draw(st.sampled_from(EFFORTS)))
+        pt.time_from_start.sec, pt.time_from_start.nanosec = int(t), int((t % 1) * 1e9)
+        msg.points.append(pt)
+    return msg
+
+
+def _outcome(fn, arg):
+    try:
+        p = fn(arg)
+    except MessageError as exc:
+        return 'refused', str(exc).split(':')[0]
+    return 'ok', (p.t.tolist(), p.pos.tolist(), p.vel.tolist(), p.acc.tolist(), p.events)
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(_trajectories())
+def test_raw_to_profile_reads_what_msg_to_profile_reads(msg):
+    assert _outcome(lambda raw: raw_to_profile(raw), serialize_message(msg)) == _outcome(msg_to_profile, msg)
+
+
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(st.data())
+def test_a_cut_or_garbled_profile_is_refused_never_a_crash(data):
+    raw = bytearray(serialize_message(data.draw(_trajectories())))
+    cut = data.draw(st.integers(0, len(raw)))
+    garbled = bytes(raw[:cut]) + data.draw(st.binary(max_size=16))
+    try:
+        raw_to_profile(garbled)
+    except MessageError:
+        pass

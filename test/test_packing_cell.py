@@ -43,8 +43,9 @@ def client():
 @pytest.mark.slow
 def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp_path, client):
     env = _env(tmp_path, 60)
+    cell_out = tmp_path / 'cell.out'
     cell = subprocess.Popen([str(ROOT / 'scripts' / 'run'), '--cycles', '3', *_cell_args(tmp_path)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=cell_out.open('w'), stderr=subprocess.STDOUT, text=True)
     node, ex = client(env['ROS_DOMAIN_ID'])
     events, joints, diags, bridge = [], [], [], []
     arrivals = []
@@ -61,9 +62,10 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
         assert spin_for(ex, 60.0, lambda: events), 'no cycle event'
         monitor = subprocess.Popen([str(BIN / 'fivebar-monitor'), '--duration', '8', '--plain', '--check'], env=env,
                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        n0 = len(arrivals)
+        n0, m0 = len(arrivals), len(markers)
         spin_for(ex, 4.0)
         rate = (len(arrivals) - n0) / 4.0
+        markers_rate = (len(markers) - m0) / 4.0
         out, _ = monitor.communicate(timeout=20)
         # Every expected topic seen. A monitor joining has been seen to stall this 2-core machine
         # into a stream-stall stop (recovered by packing_cell in simulation); cycle events may
@@ -76,10 +78,14 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
         assert len(joints) > 100 and np.abs([j.velocity for j in joints[-50:]]).max() > 0
         assert diags and diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
         # the linkage as the markers draw it, from the fed-back crank angles
-        assert len(markers) > 20, len(markers)
+        assert markers_rate >= 15.0, markers_rate  # 25 Hz published, as this busy client receives them
         drawn = {m.ns for m in markers[-1].markers}
-        assert {'crank_ab', 'crank_fe', 'link_de', 'coupler_bcd', 'desired_path', 'labels', 'crate'} <= drawn, drawn
-        out, _ = cell.communicate(timeout=120)
+        assert {'crank_ab', 'crank_fe', 'link_de', 'coupler_bcd', 'joints'} <= drawn, drawn
+        static = [a for a in markers if any(m.ns == 'desired_path' for m in a.markers)]
+        assert static and {'labels', 'crate', 'key_points'} <= {m.ns for m in static[-1].markers}
+        # the client goes on listening until the cell is done: every event of the three cycles
+        assert spin_for(ex, 120.0, lambda: cell.poll() is not None), 'packing_cell did not end'
+        out = cell_out.read_text()
     finally:
         if cell.poll() is None:
             cell.send_signal(signal.SIGINT)

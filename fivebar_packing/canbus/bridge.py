@@ -49,6 +49,7 @@ from ..core.drive import (
     interpolation_period,
 )
 from ..realtime import realtime_priority
+from .polled import poll, take_over_notifier
 
 SYNC_COB = 0x80
 SYNC_OVERFLOW = 240  # 0x1019: the SYNC counter runs 1..240
@@ -237,8 +238,12 @@ class CanBridge:
     """Drives two CiA 402 drives in CSP from setpoint windows."""
 
     def __init__(self, cfg: BridgeConfig, bus: can.BusABC | None = None,
-                 on_state: Callable[[BridgeState, str], None] | None = None):
+                 on_state: Callable[[BridgeState, str], None] | None = None,
+                 after_sync: Callable[[], None] | None = None):
+        """after_sync: called on the loop thread right after each SYNC (the simulated drives'
+        step, so that they answer every SYNC before the next one)."""
         self.cfg = cfg
+        self.after_sync = after_sync
         self.state = BridgeState.INIT
         self.reason = ''
         self.on_state = on_state
@@ -492,12 +497,8 @@ class CanBridge:
         # the last SYNC are always handled before the next (a notifier thread starved of the GIL
         # on a busy machine was seen running 40 ms behind).
         net = self._network
-        assert net is not None and net.notifier is not None
-        listeners = list(net.notifier.listeners)
-        self._polled = [x for x in listeners if isinstance(x, can.Listener)]  # ours and canopen's: all Listeners
-        for listener in listeners:
-            net.notifier.remove_listener(listener)
-        net.notifier.stop()  # with no listeners left: none of them is stopped (the log stays open)
+        assert net is not None
+        self._polled = take_over_notifier(net)  # ours and canopen's
         self._running = True
         self._thread = threading.Thread(target=self._loop, name='can_cyclic', daemon=True)
         self._thread.start()
@@ -533,9 +534,7 @@ class CanBridge:
         bus = self._bus
         assert bus is not None
         try:
-            while (msg := bus.recv(0.0)) is not None:
-                for listener in self._polled:
-                    listener.on_message_received(msg)
+            poll(bus, self._polled)
         except can.CanError as exc:
             self.fault(f'CAN receive failure: {exc}')
 
@@ -566,13 +565,20 @@ class CanBridge:
         net.send_message(SYNC_COB, bytes([self._counter]))
         self._sync_wall = time.time()
         self.stats.syncs += 1
+        if self.after_sync is not None:
+            self.after_sync()
 
     def _follow(self, t_bus: float) -> None:
         """READY/FOLLOWING: adopt the newest window if safe, then set the targets from it."""
         last = np.array([a.target for a in self.axes])
         actual = np.array([a.position for a in self.axes])
         new, self._inbox = self._inbox, None
-        if new is not None and (self._window is None or new.stamp > self._window.stamp):
+        if new is not None and new.stamp > t_bus + 2 * self.cfg.period:
+            # A stream's first point is now, never periods after this SYNC. Taken, such a window
+            # would hold the targets at its first point (a stop with no ramp) and refuse the real
+            # stream as out of order until the watchdog stops the cell.
+            self.refuse(f'from the future: stamped {new.stamp - t_bus:.4f} s after the bus time')
+        elif new is not None and (self._window is None or new.stamp > self._window.stamp):
             try:
                 if self.state == BridgeState.READY:
                     # Re-arming: only a stream that starts where the cranks are (the trajectory

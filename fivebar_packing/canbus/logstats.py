@@ -45,8 +45,8 @@ def read_log(path: str | Path) -> list[can.Message]:
     return list(can.LogReader(str(path)))
 
 
-def bus_timing(frames: Iterable[can.Message], period_s: float, rpdo_cobs: Iterable[int], bitrate: int = 1_000_000,
-               t0: float = -np.inf, t1: float = np.inf) -> BusTiming:
+def bus_timing(frames: Iterable[can.Message], period_s: float, rpdo_cobs: Iterable[int], *,
+               bitrate: int = 1_000_000, t0: float = -np.inf, t1: float = np.inf) -> BusTiming:
     """Timing of the frames with t0 <= timestamp <= t1 (s, the log's clock)."""
     win = [m for m in frames if t0 <= m.timestamp <= t1 and not m.is_error_frame]
     sync_t = np.array([m.timestamp for m in win if m.arbitration_id == SYNC_COB])

@@ -72,7 +72,8 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     out_thread.start()
 
     drives = SimulatedDrives(cfg.channel, cfg.eds, cfg.joints, sim.lag_s, sim.initial_rad, cfg.bitrate) if sim else None
-    bridge = CanBridge(cfg, on_state=lambda s, r: send(('state', s.value, r, [a.position for a in bridge.axes])))
+    bridge = CanBridge(cfg, on_state=lambda s, r: send(('state', s.value, r, [a.position for a in bridge.axes])),
+                       after_sync=drives.step if drives is not None else None)
     running = True
 
     def report() -> None:

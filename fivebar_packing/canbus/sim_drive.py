@@ -23,6 +23,7 @@ import canopen
 
 from ..core.cia402 import MODE_CSP, SW_FOLLOWING_ERROR, DriveState, StateMachine
 from ..core.drive import INT32_SPAN, JointCalibration
+from .polled import poll, take_over_notifier
 
 EMCY_GENERIC = 0x1000
 EMCY_FOLLOWING_ERROR = 0x8611
@@ -34,7 +35,8 @@ def _wrap32(c: int) -> int:
 
 
 class SimulatedDrive:
-    """One simulated drive; all its callbacks run on the simulation network's notifier thread."""
+    """One simulated drive; its callbacks run on the simulation network's notifier thread, or on the
+    CAN loop's thread once that steps the drives (SimulatedDrives.step)."""
 
     def __init__(self, network: canopen.Network, node_id: int, eds: Path, lag_s: float = 0.004,
                  initial_counts: int = 0):
@@ -270,12 +272,26 @@ class SimulatedDrives:
                  initial_rad: tuple[float, ...] = (0.0, 0.0), bitrate: int = 1_000_000):
         self.network = canopen.Network()
         self.network.connect(interface='virtual', channel=channel, bitrate=bitrate)
+        self._polled: list[can.Listener] | None = None  # set once step() reads the bus itself
         self.joints = {cal.name: cal for cal in joints}
         self.drives = {cal.name: SimulatedDrive(self.network, cal.node_id, eds, lag_s, cal.to_counts(q0))
                        for cal, q0 in zip(joints, initial_rad, strict=True)}
 
     def __getitem__(self, name: str) -> SimulatedDrive:
         return self.drives[name]
+
+    def step(self) -> None:
+        """Handle every frame that has arrived (SYNC, RPDOs, SDO, NMT) on the caller's thread.
+
+        The first call takes the network off its notifier thread for good: the CAN loop calls
+        this right after each SYNC (CanBridge.after_sync), so the drives answer each SYNC at once
+        and a busy machine cannot starve them into TPDO silence (a hardware drive answers in
+        microseconds whatever the host's load). Bring-up runs before, on the notifier.
+        """
+        if self._polled is None:
+            self._polled = take_over_notifier(self.network)
+        assert self.network.bus is not None
+        poll(self.network.bus, self._polled)
 
     def send_error_frame(self) -> None:
         assert self.network.bus is not None

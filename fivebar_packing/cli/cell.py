@@ -24,6 +24,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -32,9 +33,11 @@ import rclpy
 import yaml
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from ..core.paths import shipped_config
+from ..ros.spin import spin_once
 from .monitor import CellMonitor, StatusView
 
 NODES = ('synthesis_node', 'trajectory_node', 'can_bridge_node')
@@ -49,8 +52,15 @@ def _interrupt_when_parent_dies() -> None:
         pass
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt  # SIGTERM (systemd, timeout) stops the cell like Ctrl-C
+# Ctrl-C (SIGINT) and SIGTERM (systemd, timeout) set this; the main loop stops the cell in order.
+# A flag, not an exception raised wherever the main thread happens to be: raised inside rclpy's
+# executor, a KeyboardInterrupt was seen swallowed there, leaving the status view frozen and the
+# cell running.
+_STOP = threading.Event()
+
+
+def _request_stop(signum: int, frame: Any) -> None:
+    _STOP.set()
 
 
 def _simulated(params_file: Path, ros_args: list[str]) -> bool:
@@ -100,6 +110,14 @@ class Cell:
             self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                                                 preexec_fn=_interrupt_when_parent_dies)
 
+    def last_line(self, name: str) -> str:
+        """The last non-empty line of a node's log (why it exited, as a rule)."""
+        try:
+            lines = (self.log_dir / f'{name}.log').read_text(errors='replace').splitlines()
+        except OSError:
+            return ''
+        return next((line for line in reversed(lines) if line.strip()), '')
+
     def exited(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
@@ -140,11 +158,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f'no such parameters file: {params_file}')
     ns = _namespace(ros_args)
 
-    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, _request_stop)
+    signal.signal(signal.SIGTERM, _request_stop)
     cell = Cell(params_file, ros_args, args.log_dir)
     cell.start()  # before rclpy starts threads here: preexec_fn runs between fork and exec
     ctx = Context()
-    rclpy.init(context=ctx)
+    # Its own node takes no user arguments (the nodes do); the namespace is passed explicitly.
+    rclpy.init(args=['packing_cell'], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('packing_cell', context=ctx)
     monitor = CellMonitor(node, ns, watch_stream=False)
     stop_client = node.create_client(Trigger, f'{ns}/trajectory/stop')
@@ -162,14 +182,16 @@ def main(argv: list[str] | None = None) -> int:
     full_since: float | None = None
     try:
         with StatusView(plain=True if args.plain else None) as view:
-            while True:
-                ex.spin_once(timeout_sec=0.1)
+            while not _STOP.is_set():
+                spin_once(ex, node)
                 snap = monitor.snapshot()
                 view.show(snap)
                 dead = cell.exited()
                 if dead:
                     print(f'packing_cell: {", ".join(f"{n} exited with code {c}" for n, c in dead.items())}; '
                           f'see {args.log_dir}', file=sys.stderr)
+                    for name in dead:
+                        print(f'  {name}: {cell.last_line(name)}', file=sys.stderr)
                     code = 1
                     break
                 if args.cycles and snap['cycles'] >= args.cycles:
@@ -200,9 +222,10 @@ def main(argv: list[str] | None = None) -> int:
                           f'see {args.log_dir}', file=sys.stderr)
                     code = 1
                     break
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # a SIGINT before the handler above was in place
         interrupted = True
     finally:
+        interrupted = interrupted or _STOP.is_set()
         # Stop the motion first (jerk-limited, within the limits), then the nodes in order.
         if stop_client.service_is_ready() and not cell.exited():
             fut = stop_client.call_async(Trigger.Request())

@@ -15,6 +15,7 @@ Service:
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue
 import threading
 from dataclasses import dataclass, replace
@@ -69,6 +70,36 @@ class SynthesisParams:
             points_file=self.points_file, population=self.population, generations=self.generations, seed=self.seed,
             cycle_s=self.cycle_s, dwell_p_s=self.dwell_p_s, dwell_m_s=self.dwell_m_s, dwell_n_s=self.dwell_n_s,
             max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk)
+
+
+WORKER_NICE = 19
+
+
+def _start_niced(proc: mp.process.BaseProcess) -> None:
+    """Start the worker at the lowest CPU priority, from a thread of its own.
+
+    A resynthesis takes a whole core for seconds (its imports alone for one or two), and on the
+    cell's controller it must not take CPU from the motor-rate paths: the setpoint stream and the
+    CAN loop. On Linux the nice value belongs to the thread and a child process inherits its
+    starter's, so the worker runs niced from its first instruction while no thread of this node
+    is slowed.
+    """
+    failed: list[BaseException] = []
+
+    def start() -> None:
+        try:
+            os.nice(WORKER_NICE)
+        except OSError:  # not allowed here: the worker runs at this node's priority
+            pass
+        try:
+            proc.start()
+        except BaseException as exc:  # handed to the caller below
+            failed.append(exc)
+    starter = threading.Thread(target=start, name='synthesis-worker-start')
+    starter.start()
+    starter.join()
+    if failed:
+        raise failed[0]
 
 
 class SynthesisNode(Node):
@@ -218,7 +249,15 @@ class SynthesisNode(Node):
         self.get_logger().info('resynthesis started in a worker process')
         self._queue = self._ctx.Queue()
         proc = self._ctx.Process(target=cell.worker_main, args=(req, self._queue), daemon=True)
-        proc.start()
+        try:
+            _start_niced(proc)
+        except OSError as exc:
+            with self._lock:
+                self._busy = False
+            response.success = False
+            response.message = f'resynthesis failed, previous mechanism kept: cannot start the worker ({exc})'
+            self.get_logger().error(response.message)
+            return response
         self._proc = proc
         finished = self._done.wait(WORKER_TIMEOUT_S)
         with self._lock:

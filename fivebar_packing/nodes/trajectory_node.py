@@ -2,7 +2,7 @@
 
 Topics (relative; /fivebar by default):
   joint_trajectory  out  trajectory_msgs/JointTrajectory at motor_rate_hz. header.stamp = time of
-                         points[0], the setpoint now; points[1:] the look-ahead, k periods on.
+                         points[0], the setpoint now; points[1:] the look-ahead, k * lookahead_stride periods on.
                          QoS: reliable, keep-last 10, volatile. Reliable so that subscribers of
                          either reliability match (tools with default QoS, the CAN bridge with
                          best effort); keep-last so a slow subscriber never blocks the stream; the
@@ -13,10 +13,13 @@ Topics (relative; /fivebar by default):
   cycle_state       out  std_msgs/String JSON at 5 Hz: state, cycles, packages placed, crate fill.
   markers           out  visualization_msgs/MarkerArray at markers_rate_hz (25): the linkage at the
                          fed-back crank angles (at the setpoints while joint_states is silent), the
-                         desired path with key points and P/M/N, the crate with the packages in it,
-                         the package in the suction cup. Frame markers_frame, the paper's XOY frame
-                         in m (mm / 1000). Reliable, keep-last 1, volatile: a view needs only the
-                         newest, and RViz's default (reliable) subscription matches.
+                         packages in the crate and the one in the suction cup; once a second and
+                         with each new mechanism or profile also the desired path with key points
+                         and P/M/N, the crate and C's curve (RViz keeps markers by namespace/id).
+                         Frame markers_frame, the paper's XOY frame in m (mm / 1000). Reliable,
+                         keep-last 5, volatile: a view needs the newest, a few so that a
+                         once-a-second static message is not replaced before it is taken;
+                         RViz's default (reliable) subscription matches.
   mechanism         in   std_msgs/String JSON from synthesis_node (transient local, depth 1):
                          the mechanism and desired path the markers draw.
   crank_profile     in   transient local, depth 1 (from synthesis_node).
@@ -60,22 +63,24 @@ from ..core.cycle import CellSequencer, CrateConfig, Phase
 from ..core.motion import JOINTS, LimitError, ServoLimits
 from ..core.scene import Scene, doc_path, make_scene
 from ..ros import params as prm
-from ..ros.convert import MessageError, msg_to_profile, scene_markers, scene_static_markers, setpoints_to_msg
+from ..ros.convert import MessageError, raw_to_profile, scene_markers, scene_static_markers, setpoints_to_msg
 from ..ros.spin import run_node
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
-MARKERS_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+MARKERS_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 # Feedback older than this no longer shows where the cranks are: the markers fall back to setpoints.
 FEEDBACK_FRESH_S = 0.25
+STATIC_MARKERS_PERIOD_S = 1.0
 
 
 @dataclass(frozen=True)
 class TrajectoryParams:
     motor_rate_hz: int
     lookahead_s: float
+    lookahead_stride: int
     max_velocity: float
     max_acceleration: float
     max_jerk: float
@@ -96,6 +101,7 @@ class TrajectoryNode(Node):
         super().__init__('trajectory_node', namespace='fivebar', **kwargs)
         prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'setpoint rate, Hz', read_only=True)
         prm.float_param(self, 'lookahead_s', 0.02, 0.0, 0.5, 'look-ahead carried in each message, s')
+        prm.int_param(self, 'lookahead_stride', 1, 1, 50, 'motor periods between look-ahead points')
         prm.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
         prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
         prm.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
@@ -118,6 +124,8 @@ class TrajectoryNode(Node):
         self._carrying = False  # a package in the suction cup (from pick:P to place:M/N)
         self._scene: Scene | None = None
         self._static_markers: list[Any] = []
+        self._static_sent: Scene | None = None  # the scene whose static markers went out last
+        self._static_sent_at = 0.0
         self._mechanism_doc: dict[str, Any] | None = None
         self._profile_pos: np.ndarray | None = None
         # One clock for setpoints and stamps: the monotonic deadline clock, mapped once to ROS
@@ -131,7 +139,10 @@ class TrajectoryNode(Node):
         self.state_pub = self.create_publisher(String, 'cycle_state', 10)
         self.markers_pub = self.create_publisher(MarkerArray, 'markers', MARKERS_QOS)
         group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(JointTrajectory, 'crank_profile', self._on_profile, LATCHED, callback_group=group)
+        # raw: read by raw_to_profile in Python (rclpy's own conversion of a 1444-point profile
+        # holds the GIL for ~10 ms, four periods of the setpoint stream at 500 Hz)
+        self.create_subscription(JointTrajectory, 'crank_profile', self._on_profile, LATCHED, callback_group=group,
+                                 raw=True)
         self.create_subscription(JointState, 'joint_states', self._on_feedback, 10, callback_group=group)
         self.create_subscription(String, 'can_bridge/state', self._on_bridge_state, LATCHED, callback_group=group)
         self._view_group = MutuallyExclusiveCallbackGroup()
@@ -153,13 +164,15 @@ class TrajectoryNode(Node):
             return SetParametersResult(successful=True)
         new = {p.name: p.value for p in changes}
         look = new.get('lookahead_s', cur.lookahead_s)
-        if look * cur.motor_rate_hz > 200:
-            return SetParametersResult(successful=False, reason=f'lookahead_s {look} s is over 200 periods')
+        stride = new.get('lookahead_stride', cur.lookahead_stride)
+        if look * cur.motor_rate_hz / stride > 200:
+            return SetParametersResult(successful=False, reason=f'lookahead_s {look} s at lookahead_stride {stride} '
+                                       'is over 200 look-ahead points')
         return SetParametersResult(successful=True)
 
     def _read_parameters(self) -> None:
-        v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'max_velocity', 'max_acceleration', 'max_jerk',
-                            'crate_rows', 'crate_layers', 'auto_start', 'joint_names', 'markers_rate_hz',
+        v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'lookahead_stride', 'max_velocity', 'max_acceleration',
+                            'max_jerk', 'crate_rows', 'crate_layers', 'auto_start', 'joint_names', 'markers_rate_hz',
                             'markers_frame'])
         v['joint_names'] = tuple(v['joint_names'])
         self.params = TrajectoryParams(**v)
@@ -184,17 +197,17 @@ class TrajectoryNode(Node):
         last = self.seq.last_time
         return self.now_s() if last is None else last
 
-    def _on_profile(self, msg: JointTrajectory) -> None:
+    def _on_profile(self, raw: bytes) -> None:
         try:
-            profile = msg_to_profile(msg, self.params.joint_names)
-            self._profile_pos = profile.pos
-            self._rebuild_scene()
+            profile = raw_to_profile(raw, self.params.joint_names)
             with self._lock:
                 self.seq.offer_profile(profile)
                 pending = self.seq.pending
                 start = self.params.auto_start and self.seq.phase == Phase.IDLE
+            self._profile_pos = profile.pos
+            self._rebuild_scene()
             self.get_logger().info(
-                f'crank profile of {profile.cycle_s:.2f} s ({len(msg.points)} points) '
+                f'crank profile of {profile.cycle_s:.2f} s ({profile.t.size} points) '
                 + ('taken at the next cycle boundary at P' if pending else 'in force'))
             if start:
                 self._do_start()
@@ -253,8 +266,15 @@ class TrajectoryNode(Node):
             theta = self._feedback[0] if fresh and self._feedback is not None else \
                 self.seq.setpoint(self._command_time()).pos
             carrying, in_crate = self._carrying, self.seq.in_crate
+        # The static markers (hundreds of points) go out once a second and with each new scene,
+        # the moving ones every time: rclpy converts a message to C holding the GIL, and a whole
+        # scene at 25 Hz was seen taking 15 % of this process and delaying the setpoint stream.
+        now = time.monotonic()
+        static: list[Any] = []
+        if scene is not self._static_sent or now - self._static_sent_at >= STATIC_MARKERS_PERIOD_S:
+            static, self._static_sent, self._static_sent_at = self._static_markers, scene, now
         self.markers_pub.publish(scene_markers(self.get_clock().now().to_msg(), self.params.markers_frame, scene,
-                                               self._static_markers, theta, carrying, in_crate))
+                                               static, theta, carrying, in_crate))
 
     def _on_bridge_state(self, msg: String) -> None:
         try:
@@ -339,12 +359,16 @@ class TrajectoryNode(Node):
     def _tick(self, t: float, period: float) -> None:
         """Publish the setpoint for time t (s on the deadline clock) and its look-ahead."""
         stamp = RosTime(nanoseconds=self._ros_t0_ns + round(t * 1e9)).to_msg()
-        n_ahead = round(self.params.lookahead_s / period)
+        # Look-ahead points every `lookahead_stride` periods: the bridge interpolates between them
+        # (cubic Hermite on position and velocity), and a message of 11 points instead of 51
+        # costs the stream thread a fifth of the time to build and serialize.
+        step = period * self.params.lookahead_stride
+        n_ahead = round(self.params.lookahead_s / step)
         with self._lock:
             events = self.seq.advance(t)
-            pos, vel, acc = self.seq.setpoints(t + period * np.arange(n_ahead + 1))
+            pos, vel, acc = self.seq.setpoints(t + step * np.arange(n_ahead + 1))
         try:
-            self.traj_pub.publish(setpoints_to_msg(stamp, pos, vel, acc, period, self.params.joint_names))
+            self.traj_pub.publish(setpoints_to_msg(stamp, pos, vel, acc, step, self.params.joint_names))
             for ev in events:
                 self._carrying = ev.startswith('pick')
                 self.event_pub.publish(String(data=ev))

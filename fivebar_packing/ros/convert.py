@@ -8,7 +8,7 @@
     `effort` is [event code, dwell in s], with code 1 = pick at P, 2 = place at M, 3 = place at
     N. Every other sample has an empty `effort`. Such a sample is inserted at each event time.
 /fivebar/joint_trajectory carries setpoints: header.stamp is the time of points[0]; the other
-points follow at time_from_start k * period (the look-ahead).
+points follow at time_from_start k * step (the look-ahead; step = lookahead_stride periods).
 /fivebar/markers (visualization_msgs/MarkerArray) draws core.scene in the paper's XOY frame,
 scaled mm -> m (x right, y up, z = 0 the linkage plane), in the frame `markers_frame`.
 """
@@ -89,27 +89,104 @@ class MessageError(ValueError):
     """A message that cannot be used; the text names the problem."""
 
 
+# One trajectory point as plain values: time_from_start (s), positions, velocities,
+# accelerations, effort.
+_Point = tuple[float, Any, Any, Any, Any]
+
+
 def msg_to_profile(msg: JointTrajectory, joint_names: tuple[str, ...] = JOINTS) -> CycleProfile:
-    if tuple(msg.joint_names) != tuple(joint_names):
-        raise MessageError(f'crank profile names joints {list(msg.joint_names)}, expected {list(joint_names)}')
-    if len(msg.points) < 2:
-        raise MessageError(f'crank profile has {len(msg.points)} points')
+    points = [(seconds(p.time_from_start), p.positions, p.velocities, p.accelerations, p.effort) for p in msg.points]
+    return _profile(list(msg.joint_names), points, joint_names)
+
+
+def raw_to_profile(raw: bytes, joint_names: tuple[str, ...] = JOINTS) -> CycleProfile:
+    """msg_to_profile from the serialized message (CDR), without rclpy's conversion.
+
+    rclpy turns a serialized message into Python objects in C, holding the GIL throughout: for a
+    1444-point profile that took long enough to stall trajectory_node's setpoint stream (its
+    thread needs the GIL every period). Read here in Python, the GIL changes hands as usual.
+    """
     try:
-        t = np.array([seconds(p.time_from_start) for p in msg.points])
-        pos = np.array([list(p.positions) for p in msg.points], dtype=float).T
-        vel = np.array([list(p.velocities) for p in msg.points], dtype=float).T
-        acc = np.array([list(p.accelerations) for p in msg.points], dtype=float).T
+        cdr = _CdrReader(raw)
+        cdr.i32(), cdr.u32()  # header.stamp
+        cdr.string()  # header.frame_id
+        names = [cdr.string() for _ in range(cdr.count(4))]
+        points = []
+        for _ in range(cdr.count(16)):
+            pos, vel, acc, eff = cdr.doubles(), cdr.doubles(), cdr.doubles(), cdr.doubles()
+            sec, nanosec = cdr.i32(), cdr.u32()
+            points.append((sec + nanosec * 1e-9, pos, vel, acc, eff))
+    except (struct.error, ValueError, UnicodeDecodeError) as exc:
+        raise MessageError(f'crank profile: unreadable message ({exc})') from None
+    return _profile(names, points, joint_names)
+
+
+class _CdrReader:
+    """Little-endian CDR (the ROS 2 default), aligned from the end of the 4-byte encapsulation."""
+
+    def __init__(self, raw: bytes):
+        if len(raw) < 4 or raw[:2] != b'\x00\x01':
+            raise ValueError('not little-endian CDR')
+        self.raw, self.at = raw, 4
+
+    def _align(self, n: int) -> None:
+        self.at += -(self.at - 4) % n
+
+    def u32(self) -> int:
+        self._align(4)
+        (v,) = struct.unpack_from('<I', self.raw, self.at)
+        self.at += 4
+        return int(v)
+
+    def i32(self) -> int:
+        self._align(4)
+        (v,) = struct.unpack_from('<i', self.raw, self.at)
+        self.at += 4
+        return int(v)
+
+    def count(self, min_size: int) -> int:
+        """A sequence length, refused if the rest of the message cannot hold that many."""
+        n = self.u32()
+        if n * min_size > len(self.raw) - self.at:
+            raise ValueError(f'sequence of {n} does not fit the message')
+        return n
+
+    def string(self) -> str:
+        n = self.count(1)
+        s = self.raw[self.at:self.at + max(n - 1, 0)].decode()  # n counts the terminating NUL
+        self.at += n
+        return s
+
+    def doubles(self) -> np.ndarray:
+        n = self.count(8)
+        if n:
+            self._align(8)
+        a = np.frombuffer(self.raw, dtype='<f8', count=n, offset=self.at)
+        self.at += 8 * n
+        return a
+
+
+def _profile(names: list[str], points: list[_Point], joint_names: tuple[str, ...]) -> CycleProfile:
+    if tuple(names) != tuple(joint_names):
+        raise MessageError(f'crank profile names joints {list(names)}, expected {list(joint_names)}')
+    if len(points) < 2:
+        raise MessageError(f'crank profile has {len(points)} points')
+    try:
+        t = np.array([p[0] for p in points])
+        pos = np.array([list(p[1]) for p in points], dtype=float).T
+        vel = np.array([list(p[2]) for p in points], dtype=float).T
+        acc = np.array([list(p[3]) for p in points], dtype=float).T
     except ValueError:
         raise MessageError('crank profile points must all carry 2 positions, velocities and accelerations') from None
     if pos.shape[0] != 2 or vel.shape != pos.shape or acc.shape != pos.shape:
         raise MessageError('crank profile points must all carry 2 positions, velocities and accelerations')
     events = []
-    for p in msg.points:
-        if len(p.effort) == 2:
-            code = round(p.effort[0])
+    for p in points:
+        if len(p[4]) == 2:
+            code = round(p[4][0])
             if code not in EVENT_NAMES:
-                raise MessageError(f'unknown cycle event code {p.effort[0]}')
-            events.append(CycleEvent(t=seconds(p.time_from_start), name=EVENT_NAMES[code], dwell_s=float(p.effort[1])))
+                raise MessageError(f'unknown cycle event code {p[4][0]}')
+            events.append(CycleEvent(t=p[0], name=EVENT_NAMES[code], dwell_s=float(p[4][1])))
     try:
         return CycleProfile(t=t, pos=pos, vel=vel, acc=acc, events=tuple(events))
     except ValueError as exc:
@@ -118,7 +195,7 @@ def msg_to_profile(msg: JointTrajectory, joint_names: tuple[str, ...] = JOINTS) 
 
 def setpoints_to_msg(stamp: Any, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, period: float,
                      joint_names: tuple[str, ...] = JOINTS) -> JointTrajectory:
-    """points[k] is the setpoint at stamp + k * period; pos/vel/acc are (m, 2)."""
+    """points[k] is the setpoint at stamp + k * period (s); pos/vel/acc are (m, 2)."""
     msg = JointTrajectory()
     msg.header.stamp = stamp
     msg.joint_names = list(joint_names)

@@ -19,11 +19,15 @@ def spin(executor: Executor, node: Node) -> None:
     ExternalShutdownException still end the spin.
     """
     while rclpy.ok(context=node.context):
-        try:
-            executor.spin_once(timeout_sec=0.1)
-        except RuntimeError as exc:
-            if not rclpy.ok(context=node.context):
-                return
+        spin_once(executor, node)
+
+
+def spin_once(executor: Executor, node: Node, timeout_sec: float = 0.1) -> None:
+    """One executor.spin_once; a message rclpy cannot take is logged, not raised (see spin)."""
+    try:
+        executor.spin_once(timeout_sec=timeout_sec)
+    except RuntimeError as exc:
+        if rclpy.ok(context=node.context):
             node.get_logger().error(f'executor: {exc}; spinning on')
 
 
@@ -31,8 +35,13 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
              args: list[str] | None = None) -> None:
     """A node's main(), the Jazzy way: rclpy.init, spin, and on Ctrl-C or an external shutdown
     destroy the node and try_shutdown. A ValueError while making the node (parameters that do
-    not fit together) is printed with the node's name, without a traceback, exit code 2."""
-    rclpy.init(args=args)
+    not fit together) or --ros-args that rcl cannot parse are printed with the node's name,
+    without a traceback, exit code 2."""
+    try:
+        rclpy.init(args=args)
+    except RuntimeError as exc:  # rclpy's RCLError: the arguments did not parse
+        print(f'{name}: bad --ros-args: {str(exc).split(", at ")[0]}', file=sys.stderr)
+        raise SystemExit(2) from None
     node = None
     try:
         node = make_node()

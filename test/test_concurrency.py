@@ -1,0 +1,88 @@
+"""Resynthesis in a tight loop while the cell cycles does not disturb the motor-rate paths.
+
+packing_cell in simulation at 500 Hz; from outside, a CellProbe records the setpoint stream and the
+CAN log gives the SYNC timing. A quiet stretch and a stretch with resynthesize called again the
+moment each call returns are measured in the same run and compared.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from std_srvs.srv import Trigger
+
+from fivebar_packing.canbus.logstats import bus_timing, read_log
+from fivebar_packing.cli.probe import CellProbe
+
+BIN = Path(sys.executable).parent
+RATE = 500
+STRETCH_S = 20.0
+
+
+def _stretch(probe, seconds, during=None):
+    t0, w0 = time.monotonic(), time.time()
+    n_events = len(probe.rec.events)
+    (during or time.sleep)(seconds)
+    t1, w1 = time.monotonic(), time.time()
+    return dict(stream=probe.stream_stats(t0, t1, 1.0 / RATE), events=len(probe.rec.events) - n_events,
+                window=(w0, w1))
+
+
+@pytest.mark.slow
+def test_resynthesis_in_a_tight_loop_leaves_the_stream_and_the_bus_timing_alone(tmp_path, monkeypatch):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(110 + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])  # the probe in this process joins the cell's domain
+    log = tmp_path / 'can.log'
+    cell = subprocess.Popen([str(BIN / 'packing_cell'), '--plain', '--log-dir', str(tmp_path / 'logs'), '--ros-args',
+                             '-p', f'can_log_file:={log}', '-p', f'state_dir:={tmp_path / "state"}',
+                             '-p', 'population:=40', '-p', 'generations:=30'],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    probe = CellProbe()
+    client = probe.node.create_client(Trigger, '/fivebar/synthesis/resynthesize')
+    answers = []
+
+    def hammer(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            fut = client.call_async(Trigger.Request())
+            while not fut.done():
+                time.sleep(0.01)
+            answers.append(fut.result())
+    try:
+        probe.wait(lambda r: len(r.events) >= 2, 90.0, 'cycling')
+        assert client.wait_for_service(timeout_sec=10.0)
+        quiet = _stretch(probe, STRETCH_S)
+        loaded = _stretch(probe, STRETCH_S, hammer)
+        faults = [b['reason'] for _, b in probe.rec.bridge if b.get('state') == 'fault']
+    finally:
+        probe.close()
+        if cell.poll() is None:
+            os.killpg(cell.pid, signal.SIGINT)
+        out, _ = cell.communicate(timeout=30)
+    assert cell.returncode == 0, out[-3000:]
+    frames = read_log(log)
+    for s in (quiet, loaded):
+        s['bus'] = bus_timing(frames, 1.0 / RATE, (0x201, 0x202), t0=s['window'][0], t1=s['window'][1])
+    done = [a for a in answers if a.success]
+    print(f'{len(answers)} resynthesize calls, {len(done)} done: {[a.message for a in answers][:3]}')
+    for name, s in (('quiet', quiet), ('resynthesizing', loaded)):
+        b, st = s['bus'], s['stream']
+        print(f"{name}: stream {st.rate_hz:.1f} Hz, p99 {st.source_p99_ms:.3f} ms; SYNC p99 "
+              f"{b.period_error_p99_ms:.3f} ms, max {b.period_error_max_ms:.2f} ms, missed {b.missed_periods}; "
+              f"{s['events']} cycle events")
+    assert len(done) >= 2, [a.message for a in answers]
+    assert not faults, faults
+    assert loaded['events'] >= 2  # still cycling, new profiles swapped in at P
+    # Not disturbed: the bus timing with resynthesis as without (a margin for this shared 2-core
+    # VM's own noise), and within a period at the p99; the stream keeps its rate.
+    qb, lb = quiet['bus'], loaded['bus']
+    assert lb.period_error_p99_ms <= max(2.0 * qb.period_error_p99_ms, qb.period_error_p99_ms + 0.3)
+    assert lb.period_error_p99_ms <= 1e3 / RATE
+    assert lb.missed_periods <= qb.missed_periods + 0.001 * lb.syncs
+    assert loaded['stream'].rate_hz >= 0.95 * RATE
+    assert loaded['stream'].source_p99_ms <= max(2.0 * quiet['stream'].source_p99_ms, 1e3 / RATE)
