@@ -1,7 +1,11 @@
 """Synthesis wall time: the vectorised pipeline against a pymoo ElementwiseProblem baseline.
 
 Both run the same two NSGA-II stages (same settings, same seed) in this one process; the
-baseline evaluates one candidate per call, the way a pymoo ElementwiseProblem does.
+baseline evaluates one candidate per call, the way a pymoo ElementwiseProblem does. Each run
+also times the problem evaluations alone (Problem.evaluate, as pymoo's Evaluator calls it), so
+the speed-up is given for the whole stages and for the evaluations: what is left over is
+pymoo's own per-generation work (survival, mating, duplicate elimination), the same in both.
+Then the vectorised stages as population and generations grow.
 Prints a table and writes bench/results/synthesis.json.
 
   .venv/bin/python bench/synthesis_bench.py [--repeat N]
@@ -52,15 +56,36 @@ class ElementwiseStage2(ElementwiseProblem):
         out['F'], out['G'] = ev.F[0], ev.G[0]
 
 
-def two_stages(path, synth, elementwise: bool) -> float:
+class _Timed:
+    """Adds up the time spent in a problem's evaluate()."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    def wrap(self, problem):
+        inner = problem.evaluate
+
+        def evaluate(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - t0
+        problem.evaluate = evaluate
+        return problem
+
+
+def two_stages(path, synth, elementwise: bool) -> tuple[float, float]:
+    """(wall time of both stages, time in the problems' evaluate) in s."""
+    timer = _Timed()
     t0 = time.perf_counter()
     p1 = Stage1Problem(path, synth)
-    f1 = run_nsga2(ElementwiseStage1(p1) if elementwise else p1, synth, 'stage1')
+    f1 = run_nsga2(timer.wrap(ElementwiseStage1(p1) if elementwise else p1), synth, 'stage1')
     ev1 = evaluate_stage1(path, f1.X, synth)
     s1 = Stage1Choice.from_eval(ev1, int(np.argmin(f1.F[:, 0])))
     p2 = Stage2Problem(path, s1, synth)
-    run_nsga2(ElementwiseStage2(p2) if elementwise else p2, synth, 'stage2')
-    return time.perf_counter() - t0
+    run_nsga2(timer.wrap(ElementwiseStage2(p2) if elementwise else p2), synth, 'stage2')
+    return time.perf_counter() - t0, timer.seconds
 
 
 def main() -> None:
@@ -71,17 +96,25 @@ def main() -> None:
     rows = []
     synth = SynthesisSettings()
     full = min(_timed(lambda: synthesize(path, synth, ProfileSettings())) for _ in range(args.repeat))
-    vec = min(two_stages(path, synth, False) for _ in range(args.repeat))
-    elem = min(two_stages(path, synth, True) for _ in range(max(1, args.repeat // 2)))
+    vec, vec_eval = min(two_stages(path, synth, False) for _ in range(args.repeat))
+    elem, elem_eval = min(two_stages(path, synth, True) for _ in range(max(1, args.repeat // 2)))
     rows.append(dict(case='default (pop 100, 100 gens)', full_pipeline_s=full, two_stages_vectorised_s=vec,
-                     two_stages_elementwise_s=elem, speedup=elem / vec))
-    for pop, gens in ((200, 100), (400, 100), (100, 200), (100, 400), (100, 800)):
+                     two_stages_elementwise_s=elem, speedup=elem / vec, evaluate_vectorised_s=vec_eval,
+                     evaluate_elementwise_s=elem_eval, evaluate_speedup=elem_eval / vec_eval,
+                     pymoo_overhead_s=vec - vec_eval))
+    for pop, gens in ((100, 100), (200, 100), (400, 100), (100, 200), (100, 400), (100, 800)):
         s = SynthesisSettings(pop_size=pop, n_gen=gens)
-        rows.append(dict(case=f'pop {pop}, {gens} gens', two_stages_vectorised_s=two_stages(path, s, False)))
-    print(f"{'case':<28} {'full (s)':>9} {'vectorised (s)':>15} {'elementwise (s)':>16} {'speed-up':>9}")
+        wall, ev = two_stages(path, s, False)
+        rows.append(dict(case=f'pop {pop}, {gens} gens', two_stages_vectorised_s=wall, evaluate_vectorised_s=ev))
+    print('| case | full pipeline (s) | two stages, vectorised (s) | elementwise (s) | speed-up | '
+          'evaluate, vectorised (s) | elementwise (s) | speed-up |')
+    print('|---|---|---|---|---|---|---|---|')
+    nan = float('nan')
     for r in rows:
-        print(f"{r['case']:<28} {r.get('full_pipeline_s', float('nan')):9.2f} {r['two_stages_vectorised_s']:15.2f} "
-              f"{r.get('two_stages_elementwise_s', float('nan')):16.2f} {r.get('speedup', float('nan')):9.1f}")
+        print(f"| {r['case']} | {r.get('full_pipeline_s', nan):.2f} | {r['two_stages_vectorised_s']:.2f} | "
+              f"{r.get('two_stages_elementwise_s', nan):.2f} | {r.get('speedup', nan):.1f}x | "
+              f"{r['evaluate_vectorised_s']:.3f} | {r.get('evaluate_elementwise_s', nan):.2f} | "
+              f"{r.get('evaluate_speedup', nan):.0f}x |".replace('nan', '-').replace('-x', '-'))
     out = Path(__file__).with_name('results')
     out.mkdir(exist_ok=True)
     (out / 'synthesis.json').write_text(json.dumps(dict(machine=platform.platform(), python=platform.python_version(),

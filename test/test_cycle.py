@@ -1,5 +1,6 @@
 """The cycle sequencer: order of events, counters, crate pause, profile swap, stop; all within limits."""
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,27 @@ def test_profile_over_the_limits_is_refused_and_the_running_one_stays(profile):
     assert seq.profile is None
     with pytest.raises(LimitError, match='no crank profile'):
         seq.start(0.0)
+
+
+def test_a_restart_in_mid_carry_picks_no_second_package(profile):
+    seq = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10), initial=np.array([0.3, -1.0]))
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    _, _, events = run(seq, 0.0, 12.0)
+    t_pick = next(t for t, e in events if e == 'pick:P' and t > 1.0)  # the second pick, carrying to N
+    seq2 = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10), initial=np.array([0.3, -1.0]))
+    seq2.offer_profile(profile)
+    seq2.start(0.0)
+    _, _, before = run(seq2, 0.0, t_pick + 0.5)
+    # a fault in mid-carry: the drives stop where they are, the bridge reports ready, and the
+    # trajectory node restarts from there (as trajectory_node does on can_bridge/state)
+    t = t_pick + 0.5
+    held = seq2.setpoint(t).pos
+    seq2.hold_at(t, held)
+    seq2.start(t + 1.0, held, np.zeros(2))
+    _, _, after = run(seq2, t + 1.0, t + 1.0 + 2 * profile.cycle_s)
+    names = [e for _, e in before + after]
+    assert names.count('pick:P') == names.count('place:M') + names.count('place:N') + (names[-1] == 'pick:P')
+    for a, b in itertools.pairwise(names):
+        assert not (a == 'pick:P' and b == 'pick:P'), names
+    assert seq2.packages == names.count('place:M') + names.count('place:N')

@@ -4,15 +4,25 @@ The chain is the one the nodes run, without the clocks: CellSequencer (trajector
 setpoint windows with the look-ahead -> check_window / check_continuity and sampling at the
 SYNC times (the CAN bridge) -> int32 drive counts (JointCalibration) -> drives with a
 first-order lag -> counts back to unwrapped angles. 1000 pick/place cycles (500 double
-cycles, 50 crates with a crate swap each) run in a few seconds of wall time. The wall-clock
-soak of the real processes is test_packing_cell's and bench/cell_bench.py --soak's.
+cycles, 50 crates with a crate swap each) run in about half a minute of wall time.
+
+Then the real thing on the wall clock: packing_cell in simulation at 500 Hz for 16 double cycles
+(about two minutes, a crate swap included), watched from outside; the 10-minute run is
+`bench/cell_bench.py --rates 500 --duration 600 --soak` (bench/run --soak).
 """
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from fivebar_packing.canbus.logstats import bus_timing, read_log
+from fivebar_packing.cli.probe import CellProbe, tree_usage
 from fivebar_packing.core import cell
 from fivebar_packing.core.cycle import CellSequencer, CrateConfig, Phase
 from fivebar_packing.core.drive import JointCalibration, JointLimits, SetpointWindow, check_continuity
@@ -108,3 +118,60 @@ def test_a_thousand_pick_place_cycles_lose_nothing_and_drift_nowhere(profile, ca
     assert np.abs(turns - np.round(turns)).max() * 2 * np.pi < 1e-6
     # memory flat: under 5 % growth from the 100th package to the 1000th
     assert _rss_bytes() <= rss_warm * 1.05, (rss_warm, _rss_bytes())
+
+
+SOAK_CYCLES = 16
+# Missed SYNC periods allowed over the soak: 1 %. This shared 2-core VM has shown stalls of the
+# whole machine of 10-100 ms while the cell (about one core) and the watching client run; the
+# figure is printed, and the 10-minute bench run reports it against the goal of none.
+MISSED_BUDGET = 0.01
+
+
+@pytest.mark.slow
+def test_the_cell_for_sixteen_cycles_counts_every_package_and_stays_flat(tmp_path, monkeypatch):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(130 + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])  # the probe joins the cell's domain
+    log, out_file = tmp_path / 'can.log', tmp_path / 'cell.out'
+    cell_proc = subprocess.Popen(
+        [str(Path(sys.executable).parent / 'packing_cell'), '--plain', '--cycles', str(SOAK_CYCLES), '--log-dir',
+         str(tmp_path / 'logs'), '--ros-args', '-p', f'can_log_file:={log}', '-p', f'state_dir:={tmp_path / "s"}'],
+        env=env, stdout=out_file.open('w'), stderr=subprocess.STDOUT, start_new_session=True)
+    probe = CellProbe(watch_stream=False)
+    rss = []
+    try:
+        probe.wait(lambda r: r.events, 90.0, 'first cycle event')
+        w0 = time.time()
+        while cell_proc.poll() is None:
+            rss.append((time.monotonic(), tree_usage(cell_proc.pid)[1]))
+            time.sleep(5.0)
+        w1 = time.time()
+        time.sleep(0.5)
+        events = [e for _, e in probe.rec.events]
+        states = [s for _, s in probe.rec.states]
+        follow = list(probe.rec.following)
+    finally:
+        probe.close()
+        if cell_proc.poll() is None:
+            os.killpg(cell_proc.pid, signal.SIGINT)
+            cell_proc.wait(30)
+    out = out_file.read_text()
+    assert cell_proc.returncode == 0, out[-3000:]
+    # counters match the events exactly: every pick and place seen once, the cell's own count the same
+    placed = sum(e.startswith('place') for e in events)
+    assert placed == 2 * SOAK_CYCLES == sum(e == 'pick:P' for e in events), events
+    assert f'done after {SOAK_CYCLES} cycles, {2 * SOAK_CYCLES} packages placed' in out, out[-2000:]
+    assert states[-1]['packages_placed'] == 2 * SOAK_CYCLES
+    # SYNC periods missed within the budget
+    bus = bus_timing(read_log(log), 1 / 500, (0x201, 0x202), t0=w0, t1=w1)
+    print(f'soak: {bus.syncs} SYNCs over {bus.duration_s:.0f} s, {bus.missed_periods} missed, p99 period error '
+          f'{bus.period_error_p99_ms:.3f} ms, max {bus.period_error_max_ms:.2f} ms')
+    assert bus.missed_periods <= MISSED_BUDGET * bus.syncs
+    # following error: no growth (the peak of the last third against the first third)
+    third = len(follow) // 3
+    first, last = max(f for _, f in follow[:third]), max(f for _, f in follow[-third:])
+    print(f'soak: following error peak {first:.4f} rad in the first third, {last:.4f} rad in the last')
+    assert last <= 1.5 * first + 0.005
+    # memory flat: under 5 % growth from the first minute on
+    start = next(r for t, r in rss if t - rss[0][0] >= 60.0)
+    print(f'soak: resident memory {start / 2**20:.0f} MB after a minute, {rss[-1][1] / 2**20:.0f} MB at the end')
+    assert rss[-1][1] <= 1.05 * start

@@ -230,6 +230,10 @@ class CellSequencer:
             for ev in seg.profile.events:
                 te = seg.t0 + ev.t
                 if (last < te or (include_last and te == last)) and te <= now and te < end:
+                    if ev.name == 'pick:P' and self.last_event == 'pick:P':
+                        # A restart after a stop in mid-carry comes back through P with the
+                        # package still in the cup: no second pick, the next place places it.
+                        continue
                     events.append(ev.name)
                     self._count(ev.name)
             if now < end:
