@@ -230,13 +230,26 @@ def _table(comp: dict[str, Any], res: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def _check_out(out: Path) -> None:
+    """Refuse an --out that cannot become a folder now, not after the whole synthesis."""
+    try:
+        if out.exists() and not out.is_dir():
+            raise UsageError(f'--out {out} exists and is not a folder')
+        base = out.absolute()
+        while not base.exists():
+            base = base.parent
+    except OSError as exc:  # a name too long for the OS
+        raise UsageError(f'--out {out}: {exc.strerror or exc}') from None
+    if not base.is_dir():
+        raise UsageError(f'--out {out}: {base} is not a folder')
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     path = _load(args.points)
     synth = SynthesisSettings(pop_size=args.pop, n_gen=args.gens, seed=args.seed, vel_std_limit=args.vel_std_limit)
     profile = ProfileSettings(cycle_s=args.cycle_s)
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise UsageError(f'--out {out} exists and is not a folder')
+    _check_out(out)
     t0 = time.perf_counter()
     with _Progress(args.quiet) as progress:
         res = synthesize(path, synth, profile, progress=progress)

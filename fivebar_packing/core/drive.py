@@ -146,6 +146,22 @@ def check_window(names: list[str], expected: tuple[str, ...], t: np.ndarray, pos
         if amax > limits.max_acceleration:
             raise SetpointError(f'{name} acceleration {amax:.4g} rad/s^2 over the limit '
                                 f'{limits.max_acceleration:g} rad/s^2')
+    if t.size > 1:
+        # The bus follows the look-ahead by cubic Hermite interpolation (SetpointWindow.sample):
+        # a jump between two points with modest velocities at them would pass the checks above.
+        # Its velocity on each segment, a s^2 + b s + v0 (s in 0..1), may exceed the limit by
+        # check_continuity's 50 % at most.
+        with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
+            d = np.diff(pos, axis=0) / np.diff(t)[:, None]
+            v0, v1 = vel[:-1], vel[1:]
+            a, b = 3 * (v0 + v1) - 6 * d, 6 * d - 4 * v0 - 2 * v1
+            s = np.clip(np.nan_to_num(-b / (2 * a), nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)  # the vertex
+            peak = np.maximum(np.abs((a * s + b) * s + v0), np.abs(v1))
+        allowed = 1.5 * limits.max_velocity
+        if not (peak <= allowed).all():  # NaN from an overflow fails too
+            k, j = np.unravel_index(int(np.argmax(np.where(np.isfinite(peak), peak, np.inf))), peak.shape)
+            raise SetpointError(f'{expected[j]} look-ahead moves at {peak[k, j]:.4g} rad/s between points {k} and '
+                                f'{k + 1} (at most {allowed:.4g} rad/s): a jump in the look-ahead')
     return SetpointWindow(t=t, pos=pos, vel=vel, acc=acc)
 
 

@@ -92,7 +92,7 @@ def build_path(xy_in: object, key_in: object, source: str, place: tuple[int, int
     """
     try:
         xy = np.asarray(xy_in, dtype=float)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an int too large for a float
         raise PointsError(f'{source}: coordinates must be numbers ({exc})') from None
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise PointsError(f'{source}: expected a list of [x, y] pairs, got shape {xy.shape}')
@@ -109,16 +109,17 @@ def build_path(xy_in: object, key_in: object, source: str, place: tuple[int, int
         key = key.astype(bool)
     if not key.any():
         raise PointsError(f'{source}: no key points; at least P, M and N must be key points')
-    step = np.hypot(*np.diff(xy, axis=0).T)
+    with np.errstate(over='ignore', invalid='ignore'):  # 1e308-sized coordinates: inf steps, no warning
+        step = np.hypot(*np.diff(xy, axis=0).T)
+        at_p = np.hypot(*(xy - xy[0]).T) <= SAME_POINT_MM
     if step[-1] <= SAME_POINT_MM and n > 1:
         raise PointsError(f'{source}: points {n - 1} and {n} coincide; the last point must be P, once')
-    if np.hypot(*(xy[-1] - xy[0])) > SAME_POINT_MM:
+    if not at_p[-1]:
         raise PointsError(
             f'{source}: P missing: the path must start and end at the pick point P, but point 1 is '
             f'{xy[0].tolist()} and point {n} is {xy[-1].tolist()}'
         )
     repeats = np.flatnonzero(step <= SAME_POINT_MM)
-    at_p = np.hypot(*(xy - xy[0]).T) <= SAME_POINT_MM
     junctions = [int(i) for i in repeats if at_p[i]]
     others = [int(i) for i in repeats if not at_p[i]]
     if others:
@@ -158,6 +159,8 @@ def _load_yaml(path: Path) -> DesiredPath:
         doc = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise PointsError(f'{src}: not valid YAML ({str(exc).splitlines()[0]})') from None
+    except RecursionError:
+        raise PointsError(f'{src}: not valid YAML (nested too deeply)') from None
     if not isinstance(doc, dict) or 'points' not in doc:
         raise PointsError(f'{src}: expected a mapping with a "points" list')
     pts = doc['points']
@@ -178,7 +181,8 @@ def _load_yaml(path: Path) -> DesiredPath:
     place = None
     if 'place_points' in doc:
         pp = doc['place_points']
-        if not isinstance(pp, dict) or set(pp) != {'M', 'N'}:
+        if (not isinstance(pp, dict) or set(pp) != {'M', 'N'}
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in pp.values())):
             raise PointsError(f'{src}: "place_points" must map M and N to 1-based point numbers')
         place = (int(pp['M']) - 1, int(pp['N']) - 1)
     path_ = build_path(pts, key, src, place)
@@ -186,14 +190,17 @@ def _load_yaml(path: Path) -> DesiredPath:
     if sub is not None:
         want = [[1, path_.boundary + 1], [path_.boundary + 2, path_.n]]
         if sub != want:
-            raise PointsError(f'{src}: "subcycles" {sub} disagree with where P repeats ({want})')
+            raise PointsError(f'{src}: "subcycles" {sub!r} disagree with where P repeats ({want})')
     return path_
 
 
 def _load_csv(path: Path) -> DesiredPath:
     src = str(path)
     with path.open(newline='') as fh:
-        rows = list(csv.reader(fh))
+        try:
+            rows = list(csv.reader(fh))
+        except csv.Error as exc:  # a field over csv's size limit
+            raise PointsError(f'{src}: not a CSV points file ({exc})') from None
     rows = [r for r in rows if r and any(c.strip() for c in r)]
     if not rows or [c.strip().lower() for c in rows[0]] != ['x', 'y', 'key']:
         raise PointsError(f'{src}: the first line must be the header x,y,key')
@@ -219,16 +226,18 @@ def _load_csv(path: Path) -> DesiredPath:
 def load_points(path: str | Path) -> DesiredPath:
     """Load a desired path from YAML (config/desired_path.yaml style) or CSV (x,y,key)."""
     p = Path(path)
-    if not p.is_file():
-        raise PointsError(f'{p}: no such points file')
     suffix = p.suffix.lower()
     try:
+        if not p.is_file():
+            raise PointsError(f'{p}: no such points file')
         if suffix in ('.yaml', '.yml'):
             return _load_yaml(p)
         if suffix == '.csv':
             return _load_csv(p)
     except UnicodeDecodeError:
         raise PointsError(f'{p}: not a text file') from None
+    except OSError as exc:  # a name too long, no permission to read
+        raise PointsError(f'{p}: cannot read the points file ({exc.strerror or exc})') from None
     raise PointsError(f'{p}: unknown points file type {suffix!r}; use .yaml or .csv')
 
 

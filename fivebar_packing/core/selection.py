@@ -47,7 +47,8 @@ def critic_weights(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     q, p = Fn.shape
     S = Fn.std(axis=0, ddof=1) if q > 1 else np.zeros(p)
     with np.errstate(invalid='ignore', divide='ignore'):
-        r = np.corrcoef(Fn, rowvar=False) if p > 1 else np.ones((1, 1))
+        # one solution: no correlation (np.cov would warn about its degrees of freedom on stderr)
+        r = np.corrcoef(Fn, rowvar=False) if p > 1 and q > 1 else np.zeros((p, p))
     r = np.atleast_2d(np.nan_to_num(r, nan=0.0))
     np.fill_diagonal(r, 1.0)
     R = (1.0 - r).sum(axis=1)

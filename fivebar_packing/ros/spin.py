@@ -23,10 +23,15 @@ def spin(executor: Executor, node: Node) -> None:
 
 
 def spin_once(executor: Executor, node: Node, timeout_sec: float = 0.1) -> None:
-    """One executor.spin_once; a message rclpy cannot take is logged, not raised (see spin)."""
+    """One executor.spin_once; a message rclpy cannot take is logged, not raised (see spin).
+
+    ValueError too: rclpy's own parameter service raises it for a SetParameters request whose
+    parameter type is no ParameterType (Parameter.Type(42)); any client could end the node with
+    one. The request goes unanswered; the node spins on.
+    """
     try:
         executor.spin_once(timeout_sec=timeout_sec)
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:
         if rclpy.ok(context=node.context):
             node.get_logger().error(f'executor: {exc}; spinning on')
 
