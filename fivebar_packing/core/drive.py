@@ -159,9 +159,10 @@ def check_window(names: list[str], expected: tuple[str, ...], t: np.ndarray, pos
             peak = np.maximum(np.abs((a * s + b) * s + v0), np.abs(v1))
         allowed = 1.5 * limits.max_velocity
         if not (peak <= allowed).all():  # NaN from an overflow fails too
-            k, j = np.unravel_index(int(np.argmax(np.where(np.isfinite(peak), peak, np.inf))), peak.shape)
-            raise SetpointError(f'{expected[j]} look-ahead moves at {peak[k, j]:.4g} rad/s between points {k} and '
-                                f'{k + 1} (at most {allowed:.4g} rad/s): a jump in the look-ahead')
+            seg, joint = (int(i) for i in np.unravel_index(
+                int(np.argmax(np.where(np.isfinite(peak), peak, np.inf))), peak.shape))
+            raise SetpointError(f'{expected[joint]} look-ahead moves at {peak[seg, joint]:.4g} rad/s between points '
+                                f'{seg} and {seg + 1} (at most {allowed:.4g} rad/s): a jump in the look-ahead')
     return SetpointWindow(t=t, pos=pos, vel=vel, acc=acc)
 
 
