@@ -38,10 +38,12 @@ from fivebar_packing.canbus.logstats import bus_timing, read_log  # noqa: E402
 from fivebar_packing.cli.probe import CellProbe, tree_usage  # noqa: E402
 
 
-def measure(rate: int, duration: float, workdir: Path, soak: bool = False) -> dict:
+def measure(rate: int, duration: float, workdir: Path, soak: bool = False, params: tuple[str, ...] = ()) -> dict:
     log = workdir / f'can_{rate}.log'
     cmd = [str(BIN / 'packing_cell'), '--plain', '--log-dir', str(workdir / f'logs_{rate}'), '--ros-args',
            '-p', f'motor_rate_hz:={rate}', '-p', f'can_log_file:={log}', '-p', f'state_dir:={workdir / "state"}']
+    for p in params:
+        cmd += ['-p', p]
     cell = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     probe = CellProbe()
     try:
@@ -98,11 +100,12 @@ def main() -> None:
     ap.add_argument('--duration', type=float, default=30.0, help='seconds measured per rate')
     ap.add_argument('--soak', action='store_true', help='also record counters, following error and memory')
     ap.add_argument('--out', type=Path, default=ROOT / 'bench' / 'results' / 'cell.json')
+    ap.add_argument('--param', action='append', default=[], help='name:=value for the nodes (repeatable)')
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix='fivebar_bench_') as tmp:
         for rate in args.rates:
-            rows.append(measure(rate, args.duration, Path(tmp), soak=args.soak))
+            rows.append(measure(rate, args.duration, Path(tmp), soak=args.soak, params=tuple(args.param)))
             print_row(rows[-1])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(dict(machine=machine(), rows=rows), indent=1))

@@ -26,5 +26,5 @@
     crate_rows: 2            # Table 1: 365 mm / 180 mm
     crate_layers: 5          # Table 1: 330 mm / 60 mm
     auto_start: true         # start cycling when a profile arrives (simulation); false on a real cell
-    markers_rate_hz: 25      # /fivebar/markers (RViz: config/fivebar.rviz), Hz; 0 = none
+    markers_rate_hz: 20      # /fivebar/markers (RViz: config/fivebar.rviz), Hz; 0 = none
     markers_frame: fivebar   # the markers' frame_id: the paper's XOY frame in m (mm / 1000)

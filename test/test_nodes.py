@@ -197,8 +197,9 @@ def test_markers_draw_the_linkage_path_crate_and_carried_package(harness, tmp_pa
     for arr in list(markers):
         m = _by_ns(arr)
         assert {m_.header.frame_id for m_ in arr.markers} == {'fivebar'}
-        a, b = (np.array([p.x, p.y]) for p in m[('crank_ab', 0)].points)
-        f, e = (np.array([p.x, p.y]) for p in m[('crank_fe', 0)].points)
+        links = [np.array([p.x, p.y]) for p in m[('links', 0)].points]  # AF, AB, FE, DE (LINK_ORDER)
+        assert len(links) == 8 and len(m[('links', 0)].colors) == 8
+        a, b, f, e = links[2], links[3], links[4], links[5]
         assert np.hypot(*(b - a)) == pytest.approx(mech['L1'] / 1000, abs=1e-6)  # mm -> m
         assert np.hypot(*(e - f)) == pytest.approx(mech['L5'] / 1000, abs=1e-6)
         assert len(m[('coupler_bcd', 0)].points) == 3

@@ -78,9 +78,9 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
         assert len(joints) > 100 and np.abs([j.velocity for j in joints[-50:]]).max() > 0
         assert diags and diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
         # the linkage as the markers draw it, from the fed-back crank angles
-        assert markers_rate >= 15.0, markers_rate  # 25 Hz published, as this busy client receives them
+        assert markers_rate >= 14.0, markers_rate  # 20 Hz published, as this busy client receives them
         drawn = {m.ns for m in markers[-1].markers}
-        assert {'crank_ab', 'crank_fe', 'link_de', 'coupler_bcd', 'joints'} <= drawn, drawn
+        assert {'links', 'coupler_bcd', 'joints'} <= drawn, drawn
         static = [a for a in markers if any(m.ns == 'desired_path' for m in a.markers)]
         assert static and {'labels', 'crate', 'key_points'} <= {m.ns for m in static[-1].markers}
         # the client goes on listening until the cell is done: every event of the three cycles

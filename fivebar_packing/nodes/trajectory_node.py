@@ -11,7 +11,7 @@ Topics (relative; /fivebar by default):
   suction           out  std_msgs/Bool, true from the pick at P, false from the place at M/N.
                          Transient local, depth 1 (late subscribers learn the current state).
   cycle_state       out  std_msgs/String JSON at 5 Hz: state, cycles, packages placed, crate fill.
-  markers           out  visualization_msgs/MarkerArray at markers_rate_hz (25): the linkage at the
+  markers           out  visualization_msgs/MarkerArray at markers_rate_hz (20): the linkage at the
                          fed-back crank angles (at the setpoints while joint_states is silent), the
                          packages in the crate and the one in the suction cup; once a second and
                          with each new mechanism or profile also the desired path with key points
@@ -109,7 +109,7 @@ class TrajectoryNode(Node):
         prm.int_param(self, 'crate_layers', 5, 1, 100, 'package layers per crate (Table 1: 5)')
         prm.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
         prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
-        prm.int_param(self, 'markers_rate_hz', 25, 0, 30, '/fivebar/markers rate, Hz; 0 = no markers')
+        prm.int_param(self, 'markers_rate_hz', 20, 0, 30, '/fivebar/markers rate, Hz; 0 = no markers')
         prm.str_param(self, 'markers_frame', 'fivebar', "markers' frame_id: the paper's XOY frame, in m",
                       read_only=True)
         self._markers_timer: Any = None

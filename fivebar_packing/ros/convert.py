@@ -284,6 +284,9 @@ _WHITE = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
 _BROWN = ColorRGBA(r=0.6, g=0.45, b=0.25, a=1.0)
 _FAINT = ColorRGBA(r=0.2, g=0.7, b=0.3, a=0.35)
 LINK_WIDTH_M = 0.012
+# The 'links' marker's segments, in this order: frame AF, crank AB, crank FE, link DE.
+LINK_ORDER = ('frame', 'crank_ab', 'crank_fe', 'link_de')
+LINK_COLOURS = {'frame': _GREY, 'crank_ab': _BLUE, 'crank_fe': _BLUE, 'link_de': _ORANGE}
 PACKAGE_SCALE = (PACKAGE_WIDTH_MM * MM, PACKAGE_HEIGHT_MM * MM, PACKAGE_WIDTH_MM * MM)
 
 
@@ -333,12 +336,13 @@ def scene_markers(stamp: Any, frame: str, scene: Scene, static: list[Marker], th
     """The whole view at crank angles theta = [theta1, theta5] (rad)."""
     pose = linkage_pose(scene.mech, float(theta[0]), float(theta[1]))
     seg = pose.segments()
-    width = (LINK_WIDTH_M, 0.0, 0.0)
+    # The four bars in one LINE_LIST (point pairs, a colour per point), in LINK_ORDER: rclpy's
+    # conversion of a Marker costs ~0.1 ms whatever it holds, all of it with the GIL taken.
+    links = _marker(frame, 'links', Marker.LINE_LIST, _GREY, (LINK_WIDTH_M, 0.0, 0.0),
+                    np.concatenate([seg[name] for name in LINK_ORDER]))
+    links.colors = [c for name in LINK_ORDER for c in (LINK_COLOURS[name],) * 2]
     markers = list(static) + [
-        _marker(frame, 'frame_af', Marker.LINE_STRIP, _GREY, width, seg['frame']),
-        _marker(frame, 'crank_ab', Marker.LINE_STRIP, _BLUE, width, seg['crank_ab']),
-        _marker(frame, 'crank_fe', Marker.LINE_STRIP, _BLUE, width, seg['crank_fe']),
-        _marker(frame, 'link_de', Marker.LINE_STRIP, _ORANGE, width, seg['link_de']),
+        links,
         _marker(frame, 'coupler_bcd', Marker.TRIANGLE_LIST, _ORANGE, (1.0, 1.0, 1.0), seg['coupler_bcd'][:3]),
         _marker(frame, 'joints', Marker.SPHERE_LIST, _RED, (0.02, 0.02, 0.02),
                 np.stack([pose.A, pose.B, pose.C, pose.D, pose.E, pose.F])),
