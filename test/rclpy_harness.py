@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import subprocess
@@ -40,6 +41,10 @@ class Harness:
     def add(self, node: Node) -> Node:
         self.nodes.append(node)
         self.executor.add_node(node)
+        # As run_node does for a node's process: what exists now (modules, the nodes) out of the
+        # collector's sight. Full collections over this process (pytest, rclpy, numpy, pymoo and
+        # every node) were measured at 70-120 ms, nine in 20 s, each a stall of the stream threads.
+        gc.freeze()
         return node
 
     def probe(self, name: str = 'probe', namespace: str = '') -> Node:

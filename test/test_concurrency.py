@@ -47,8 +47,9 @@ def test_resynthesis_in_a_tight_loop_leaves_the_stream_and_the_bus_timing_alone(
     answers = []
 
     def hammer(seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        # at least two resyntheses done (the worker runs at nice 19: slow when the machine is busy)
+        end, latest = time.monotonic() + seconds, time.monotonic() + 3 * seconds
+        while time.monotonic() < end or (sum(a.success for a in answers) < 2 and time.monotonic() < latest):
             fut = client.call_async(Trigger.Request())
             while not fut.done():
                 time.sleep(0.01)

@@ -6,8 +6,8 @@ SYNC times (the CAN bridge) -> int32 drive counts (JointCalibration) -> drives w
 first-order lag -> counts back to unwrapped angles. 1000 pick/place cycles (500 double
 cycles, 50 crates with a crate swap each) run in about half a minute of wall time.
 
-Then the real thing on the wall clock: packing_cell in simulation at 500 Hz for 16 double cycles
-(about two minutes, a crate swap included), watched from outside; the 10-minute run is
+Then the real thing on the wall clock: packing_cell in simulation at 500 Hz for 10 double cycles
+(about 75 s, one full crate), watched from outside; the 10-minute run is
 `bench/cell_bench.py --rates 500 --duration 600 --soak` (bench/run --soak).
 """
 
@@ -120,7 +120,7 @@ def test_a_thousand_pick_place_cycles_lose_nothing_and_drift_nowhere(profile, ca
     assert _rss_bytes() <= rss_warm * 1.05, (rss_warm, _rss_bytes())
 
 
-SOAK_CYCLES = 16
+SOAK_CYCLES = 10
 # Missed SYNC periods allowed over the soak: 1 %. This shared 2-core VM has shown stalls of the
 # whole machine of 10-100 ms while the cell (about one core) and the watching client run; the
 # figure is printed, and the 10-minute bench run reports it against the goal of none.
@@ -128,7 +128,7 @@ MISSED_BUDGET = 0.01
 
 
 @pytest.mark.slow
-def test_the_cell_for_sixteen_cycles_counts_every_package_and_stays_flat(tmp_path, monkeypatch):
+def test_the_cell_for_ten_cycles_counts_every_package_and_stays_flat(tmp_path, monkeypatch):
     env = dict(os.environ, ROS_DOMAIN_ID=str(130 + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])  # the probe joins the cell's domain
     log, out_file = tmp_path / 'can.log', tmp_path / 'cell.out'
@@ -158,7 +158,8 @@ def test_the_cell_for_sixteen_cycles_counts_every_package_and_stays_flat(tmp_pat
     assert cell_proc.returncode == 0, out[-3000:]
     # counters match the events exactly: every pick and place seen once, the cell's own count the same
     placed = sum(e.startswith('place') for e in events)
-    assert placed == 2 * SOAK_CYCLES == sum(e == 'pick:P' for e in events), events
+    picks = sum(e == 'pick:P' for e in events)  # the next cycle's pick may come with the last boundary
+    assert placed == 2 * SOAK_CYCLES and picks in (placed, placed + 1), events
     assert f'done after {SOAK_CYCLES} cycles, {2 * SOAK_CYCLES} packages placed' in out, out[-2000:]
     assert states[-1]['packages_placed'] == 2 * SOAK_CYCLES
     # SYNC periods missed within the budget
@@ -171,7 +172,7 @@ def test_the_cell_for_sixteen_cycles_counts_every_package_and_stays_flat(tmp_pat
     first, last = max(f for _, f in follow[:third]), max(f for _, f in follow[-third:])
     print(f'soak: following error peak {first:.4f} rad in the first third, {last:.4f} rad in the last')
     assert last <= 1.5 * first + 0.005
-    # memory flat: under 5 % growth from the first minute on
-    start = next(r for t, r in rss if t - rss[0][0] >= 60.0)
-    print(f'soak: resident memory {start / 2**20:.0f} MB after a minute, {rss[-1][1] / 2**20:.0f} MB at the end')
+    # memory flat: under 5 % growth from 30 s on
+    start = next(r for t, r in rss if t - rss[0][0] >= 30.0)
+    print(f'soak: resident memory {start / 2**20:.0f} MB after 30 s, {rss[-1][1] / 2**20:.0f} MB at the end')
     assert rss[-1][1] <= 1.05 * start

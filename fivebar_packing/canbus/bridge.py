@@ -239,11 +239,13 @@ class CanBridge:
 
     def __init__(self, cfg: BridgeConfig, bus: can.BusABC | None = None,
                  on_state: Callable[[BridgeState, str], None] | None = None,
-                 after_sync: Callable[[], None] | None = None):
+                 after_sync: Callable[[], None] | None = None, before_loop: Callable[[], None] | None = None):
         """after_sync: called on the loop thread right after each SYNC (the simulated drives'
-        step, so that they answer every SYNC before the next one)."""
+        step, so that they answer every SYNC before the next one); before_loop: called once
+        before the loop starts (the simulated drives leave their notifier thread there)."""
         self.cfg = cfg
         self.after_sync = after_sync
+        self.before_loop = before_loop
         self.state = BridgeState.INIT
         self.reason = ''
         self.on_state = on_state
@@ -499,6 +501,8 @@ class CanBridge:
         net = self._network
         assert net is not None
         self._polled = take_over_notifier(net)  # ours and canopen's
+        if self.before_loop is not None:
+            self.before_loop()
         self._running = True
         self._thread = threading.Thread(target=self._loop, name='can_cyclic', daemon=True)
         self._thread.start()

@@ -12,6 +12,7 @@ dies, the pipe closes and the child stops the drives and closes the bus.
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import queue
 import signal
@@ -73,7 +74,8 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
 
     drives = SimulatedDrives(cfg.channel, cfg.eds, cfg.joints, sim.lag_s, sim.initial_rad, cfg.bitrate) if sim else None
     bridge = CanBridge(cfg, on_state=lambda s, r: send(('state', s.value, r, [a.position for a in bridge.axes])),
-                       after_sync=drives.step if drives is not None else None)
+                       after_sync=drives.step if drives is not None else None,
+                       before_loop=drives.take_over if drives is not None else None)
     running = True
 
     def report() -> None:
@@ -89,6 +91,8 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     threading.Thread(target=report, name='status', daemon=True).start()
     try:
         bridge.open()
+        gc.collect()
+        gc.freeze()  # as in run_node: the long-lived objects out of the collector's sight
     except BringUpError as exc:
         # BringUpError's text already says which step failed ('bring-up failed: ...' or the step)
         text = str(exc)

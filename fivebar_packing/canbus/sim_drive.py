@@ -280,18 +280,26 @@ class SimulatedDrives:
     def __getitem__(self, name: str) -> SimulatedDrive:
         return self.drives[name]
 
-    def step(self) -> None:
-        """Handle every frame that has arrived (SYNC, RPDOs, SDO, NMT) on the caller's thread.
+    def take_over(self) -> None:
+        """Take the network off its notifier thread for good; from now on `step` reads the bus.
 
-        The first call takes the network off its notifier thread for good: the CAN loop calls
-        this right after each SYNC (CanBridge.after_sync), so the drives answer each SYNC at once
-        and a busy machine cannot starve them into TPDO silence (a hardware drive answers in
-        microseconds whatever the host's load). Bring-up runs before, on the notifier.
+        Stopping the notifier waits for its read (up to canopen's 1 s timeout), so this is called
+        before the CAN loop starts (CanBridge.before_loop), never on the loop thread.
         """
         if self._polled is None:
             self._polled = take_over_notifier(self.network)
+
+    def step(self) -> None:
+        """Handle every frame that has arrived (SYNC, RPDOs, SDO, NMT) on the caller's thread.
+
+        The CAN loop calls this right after each SYNC (CanBridge.after_sync), so the drives
+        answer each SYNC at once and a busy machine cannot starve them into TPDO silence (a
+        hardware drive answers in microseconds whatever the host's load). Bring-up runs before,
+        on the notifier.
+        """
+        self.take_over()
         assert self.network.bus is not None
-        poll(self.network.bus, self._polled)
+        poll(self.network.bus, self._polled or [])
 
     def send_error_frame(self) -> None:
         assert self.network.bus is not None

@@ -21,7 +21,7 @@ import numpy as np
 import yaml
 
 from . import profile as prof
-from .kinematics import Mechanism
+from .kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from .motion import CycleEvent, CycleProfile, ServoLimits, check_profile
 from .pipeline import cycle_profile, profile_for_mechanism, synthesize
 from .points import DesiredPath, PointsError, default_points_file, load_points
@@ -30,7 +30,6 @@ from .synthesis import SynthesisError, SynthesisSettings
 from .timescale import packages_per_minute, time_optimal
 
 STATE_VERSION = 1
-MECH_KEYS = ('xA', 'yA', 'L1', 'L2', 'L3', 'L4', 'L5', 'L6', 'alpha', 'beta')
 # What the synthesis node publishes from a state (a file without one of these would crash its start).
 STATE_KEYS = ('source', 'mechanism', 'cycle_s', 'packages_per_minute', 'metrics', 'profile')
 _log = logging.getLogger(__name__)
@@ -93,8 +92,7 @@ def doc_profile(doc: dict[str, Any]) -> CycleProfile:
 
 
 def doc_mechanism(doc: dict[str, Any]) -> Mechanism:
-    m = doc['mechanism']
-    return Mechanism(**{k: float(m[k]) for k in MECH_KEYS}, assembly=int(m.get('assembly', 1)))
+    return mechanism_from_dict(doc['mechanism'])
 
 
 def run_request(req: CellRequest, progress: Any = None) -> dict[str, Any]:

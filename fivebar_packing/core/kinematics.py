@@ -11,6 +11,7 @@ K-T) that must carry its tip T through a closed sequence of points. That is `dya
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -148,6 +149,15 @@ class Mechanism:
     @property
     def total_length(self) -> float:
         return self.L1 + self.L2 + self.L3 + self.L4 + self.L5 + self.L6
+
+
+MECH_KEYS = ('xA', 'yA', 'L1', 'L2', 'L3', 'L4', 'L5', 'L6', 'alpha', 'beta')
+
+
+def mechanism_from_dict(m: dict[str, Any]) -> Mechanism:
+    """A Mechanism from its JSON/YAML form (MECH_KEYS, optional assembly); KeyError/ValueError
+    name what is missing or not a number."""
+    return Mechanism(**{k: float(m[k]) for k in MECH_KEYS}, assembly=int(m.get('assembly', 1)))
 
 
 @dataclass(frozen=True)

@@ -58,8 +58,8 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from ..core.cell import doc_mechanism
 from ..core.cycle import CellSequencer, CrateConfig, Phase
+from ..core.kinematics import mechanism_from_dict
 from ..core.motion import JOINTS, LimitError, ServoLimits
 from ..core.scene import Scene, doc_path, make_scene
 from ..ros import params as prm
@@ -74,6 +74,14 @@ MARKERS_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=R
 # Feedback older than this no longer shows where the cranks are: the markers fall back to setpoints.
 FEEDBACK_FRESH_S = 0.25
 STATIC_MARKERS_PERIOD_S = 1.0
+# A start from rest holds at the start position this long before it moves. The CAN bridge, ready
+# after bring-up or a recover, takes up only a stream that starts where the cranks are; a start
+# that moves at once (jerk-limited, 0.02 rad in under 30 ms) may have left that position by the
+# time its first window reaches the bus, and the bridge would wait on for ever.
+START_HOLD_S = 0.2
+# Cycling this long while the bridge still reports `ready`: it has not taken the stream up.
+BRIDGE_TAKE_UP_S = 1.0
+MAX_START_HOLD_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -149,6 +157,8 @@ class TrajectoryNode(Node):
         self.create_subscription(String, 'mechanism', self._on_mechanism, LATCHED, callback_group=self._view_group)
         self._set_markers_rate()
         self._restart_on_ready = False
+        self._bridge_ready_since: float | None = None  # monotonic time the bridge reported ready
+        self._take_up_hold = START_HOLD_S
         self.create_service(Trigger, 'trajectory/start', self._start, callback_group=group)
         self.create_service(Trigger, 'trajectory/stop', self._stop, callback_group=group)
         self.create_service(Trigger, 'trajectory/resume', self._resume, callback_group=group)
@@ -229,7 +239,7 @@ class TrajectoryNode(Node):
     def _on_mechanism(self, msg: String) -> None:
         try:
             doc = json.loads(msg.data)
-            doc_mechanism(doc)
+            mechanism_from_dict(doc['mechanism'])
             doc_path(doc['desired_path'])
         except (ValueError, KeyError, TypeError) as exc:
             self.get_logger().warning(f'mechanism message unusable for the markers: {exc!r}')
@@ -241,7 +251,7 @@ class TrajectoryNode(Node):
         doc = self._mechanism_doc
         if doc is None or not hasattr(self, 'markers_pub'):
             return
-        scene = make_scene(doc_mechanism(doc), doc_path(doc['desired_path']), self.params.crate_rows,
+        scene = make_scene(mechanism_from_dict(doc['mechanism']), doc_path(doc['desired_path']), self.params.crate_rows,
                            self._profile_pos)
         self._static_markers = scene_static_markers(self.params.markers_frame, scene)
         self._scene = scene
@@ -285,6 +295,9 @@ class TrajectoryNode(Node):
             self.get_logger().warning(f'unreadable can_bridge/state: {msg.data!r}')
             return
         with self._lock:
+            self._bridge_ready_since = time.monotonic() if state == 'ready' else None
+            if state == 'following':
+                self._take_up_hold = START_HOLD_S
             t = self._command_time()
             running = self.seq.phase in (Phase.STARTING, Phase.CYCLING)
             if state == 'fault':
@@ -298,7 +311,7 @@ class TrajectoryNode(Node):
                 self.seq.hold_at(t, pos)
                 self._restart_on_ready = False
                 if restart:
-                    self.seq.start(t, pos, np.zeros(2))
+                    self.seq.start(t + START_HOLD_S, pos, np.zeros(2))
                 self.get_logger().info('drives ready at the fed-back position'
                                        + ('; restarting the cycle from there' if restart else ''))
 
@@ -306,10 +319,12 @@ class TrajectoryNode(Node):
     def _do_start(self) -> str:
         with self._lock:
             fb = self._feedback
-            if fb is not None and self.seq.phase in (Phase.IDLE, Phase.HOLDING):
-                self.seq.start(self._command_time(), fb[0], fb[1])
+            at_rest = self.seq.phase in (Phase.IDLE, Phase.HOLDING)
+            t = self._command_time() + (START_HOLD_S if at_rest else 0.0)
+            if fb is not None and at_rest:
+                self.seq.start(t, fb[0], fb[1])
             else:
-                self.seq.start(self._command_time())
+                self.seq.start(t)
             return self.seq.phase.value
 
     def _start(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -341,7 +356,27 @@ class TrajectoryNode(Node):
     def _publish_state(self) -> None:
         with self._lock:
             doc = self.seq.state()
+            self._check_taken_up()
         self.state_pub.publish(String(data=json.dumps(doc)))
+
+    def _check_taken_up(self) -> None:
+        """Cycling while the bridge still waits, ready, for a stream from the cranks' position (it
+        missed the start, or became ready while this node was already moving): restart from the
+        fed-back position, through the hold, rather than wait on for ever. Lock held."""
+        since = self._bridge_ready_since
+        fb = self._feedback
+        if since is None or fb is None or time.monotonic() - since < BRIDGE_TAKE_UP_S:
+            return
+        if self.seq.phase not in (Phase.STARTING, Phase.CYCLING):
+            return
+        t = self._command_time()
+        # each retry holds twice as long: the stream may reach the bus later than the hold lasts
+        self._take_up_hold = min(2.0 * self._take_up_hold, MAX_START_HOLD_S)
+        self.seq.hold_at(t, fb[0])
+        self.seq.start(t + self._take_up_hold, fb[0], np.zeros(2))
+        self._bridge_ready_since = time.monotonic()
+        self.get_logger().warning('the CAN bridge has not taken up the stream; restarting from the fed-back position '
+                                  f'with a {self._take_up_hold:.1f} s hold')
 
     # -- the stream ---------------------------------------------------------------------------
     def _stream(self) -> None:
