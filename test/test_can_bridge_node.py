@@ -65,9 +65,10 @@ def test_bring_up_fault_and_recover_over_ros(harness, request):
     wait_for(lambda: _state(states) == 'ready', 20.0, 'drives ready')
     doc = json.loads(states[-1].data)
     assert len(doc['position']) == 2 and doc['joint_names'] == ['crank_ab', 'crank_fe']
-    wait_for(lambda: diags and len(diags[-1].status) == 3, 5.0, 'diagnostics')
+    wait_for(lambda: diags and len(diags[-1].status) == 3 and diags[-1].status[0].level == DiagnosticStatus.OK,
+             5.0, 'diagnostics at OK (1 Hz: the one before ready still says init)')
     bus = diags[-1].status[0]
-    assert bus.level == DiagnosticStatus.OK and bus.name.endswith('CAN bus')
+    assert bus.name.endswith('CAN bus')
     assert {kv.key for kv in bus.values} >= {'bus_load', 'missed_syncs', 'error_frames', 'refused_setpoints'}
     drive = {kv.key: kv.value for kv in diags[-1].status[1].values}
     assert drive['cia402_state'] == 'operation enabled' and drive['last_emcy'] == 'none'

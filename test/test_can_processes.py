@@ -151,7 +151,8 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
     n_events = len(events)
     assert spin_for(ex, 20.0, lambda: states[-1]['state'] == 'following')
     assert spin_for(ex, 20.0, lambda: len(events) > n_events + 1), events[-6:]
-    assert np.abs([js.velocity for js in joints[-10:]]).max() > 0.0
+    # moving again (the last few samples may fall in a dwell at P, M or N)
+    assert spin_for(ex, 3.0, lambda: np.abs([js.velocity for js in joints[-10:]]).max() > 0.0)
 
     # 4. Unsafe setpoints never reach the bus; a stopped stream makes the bridge hold.
     bad_pub = node.create_publisher(JointTrajectory, '/fivebar/joint_trajectory', 10)
