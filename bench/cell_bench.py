@@ -44,7 +44,9 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
            '-p', f'motor_rate_hz:={rate}', '-p', f'can_log_file:={log}', '-p', f'state_dir:={workdir / "state"}']
     for p in params:
         cmd += ['-p', p]
-    cell = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    # its status lines go to a file: a pipe nobody reads fills in minutes and blocks packing_cell
+    out = (workdir / f'cell_{rate}.out').open('w')
+    cell = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     probe = CellProbe()
     try:
         probe.wait(lambda r: r.events, 90.0, f'{rate} Hz: first cycle event')
@@ -69,7 +71,8 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
         probe.close()
         if cell.poll() is None:
             os.killpg(cell.pid, signal.SIGINT)
-        cell.communicate(timeout=30)
+        cell.wait(timeout=30)
+        out.close()
     bus = bus_timing(read_log(log), 1.0 / rate, (0x201, 0x202), t0=w0, t1=w1)
     row = dict(rate_hz=rate, duration_s=t1 - t0, stream=stream.__dict__, bus=bus.as_dict(),
                setpoint_age_p50_ms=float(bus1.get('setpoint_age_p50_ms', 'nan')),
