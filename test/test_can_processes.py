@@ -106,7 +106,10 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
         spin_for(ex, 5.0)
         if len(states) != n_states:  # an overload stall stopped the cell: not a following window
             print(f'window skipped, bridge went {[s["state"] + ": " + s["reason"] for s in states[n_states:]]}')
-            spin_for(ex, 20.0, lambda: states[-1]['state'] == 'following')
+            if states[-1]['state'] == 'fault':  # a stream-stall stop: recovered, as packing_cell does in simulation
+                fut = node.create_client(Trigger, '/fivebar/can_bridge/recover').call_async(Trigger.Request())
+                spin_for(ex, 10.0, fut.done)
+            assert spin_for(ex, 20.0, lambda: states[-1]['state'] == 'following'), states[-1]
             continue
         windows.append(t_window)
         window_joints, window_setpoints = joints[j0:], setpoints[s0:]
