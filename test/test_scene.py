@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fivebar_packing.core import cell
-from fivebar_packing.core.kinematics import Mechanism
+from fivebar_packing.core.kinematics import mechanism_from_dict
 from fivebar_packing.core.paths import shipped_config
 from fivebar_packing.core.points import default_points_file, load_points
 from fivebar_packing.core.scene import (
@@ -29,8 +29,7 @@ def paper():
 
 
 def _paper_mechanism():
-    m = yaml.safe_load(shipped_config('paper_mechanism.yaml').read_text())['mechanism']
-    return Mechanism(**{k: float(m[k]) for k in cell.MECH_KEYS}, assembly=int(m['assembly']))
+    return mechanism_from_dict(yaml.safe_load(shipped_config('paper_mechanism.yaml').read_text())['mechanism'])
 
 
 PAPER_MECH = _paper_mechanism()

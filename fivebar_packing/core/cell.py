@@ -110,7 +110,7 @@ def run_request(req: CellRequest, progress: Any = None) -> dict[str, Any]:
 def paper_state(req: CellRequest, mechanism_file: Path) -> dict[str, Any]:
     """The shipped mechanism (Table 11) with its cell profile, computed now."""
     doc = yaml.safe_load(mechanism_file.read_text())['mechanism']
-    mech = Mechanism(**{k: float(doc[k]) for k in MECH_KEYS}, assembly=int(doc['assembly']))
+    mech = mechanism_from_dict(doc)
     path = req.path()
     profile, metrics = _cell_profile(path, mech, int(doc['branch_ab']), int(doc['branch_fe']), req)
     return state_doc(mech, int(doc['branch_ab']), int(doc['branch_fe']), profile, metrics, 'paper Table 11', path)
