@@ -26,11 +26,12 @@ class Harness:
         rclpy.init(context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.nodes: list[Node] = []
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
-        while self.context.ok():
+        while self.context.ok() and not self._stop.is_set():
             try:
                 self.executor.spin_once(timeout_sec=0.05)
             except Exception:  # the context went down under us
@@ -63,11 +64,14 @@ class Harness:
         return client.call_async(srv_type.Request())
 
     def close(self) -> None:
+        # the spinning thread ends first: a node destroyed while it builds a wait set raises there
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.executor.shutdown(timeout_sec=5.0)  # callbacks still running in its pool finish
         for n in reversed(self.nodes):
             self.executor.remove_node(n)
             n.destroy_node()
         rclpy.shutdown(context=self.context)
-        self._thread.join(timeout=5.0)
 
 
 def wait_for(cond: Callable[[], Any], timeout: float, what: str) -> Any:

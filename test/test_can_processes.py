@@ -159,13 +159,16 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
 
     # 4. Unsafe setpoints never reach the bus; a stopped stream makes the bridge hold.
     bad_pub = node.create_publisher(JointTrajectory, '/fivebar/joint_trajectory', 10)
+    # published before the bridge's reader matched, the messages would be dropped unseen
+    assert spin_for(ex, 10.0, lambda: bad_pub.get_subscription_count() >= 1), 'the bridge never matched'
     for _ in range(25):
         for m in _bad_setpoints(time.time_ns()):
             bad_pub.publish(m)
         spin_for(ex, 0.02)
-    spin_for(ex, 1.5)
-    bus = {kv.key: kv.value for kv in diags[-1].status[0].values}
-    assert int(bus['refused_setpoints']) >= 4, bus
+
+    def refused():
+        return int({kv.key: kv.value for kv in diags[-1].status[0].values}['refused_setpoints'])
+    assert spin_for(ex, 5.0, lambda: refused() >= 4), diags[-1].status[0].values  # diagnostics at 1 Hz
     procs['trajectory'].send_signal(signal.SIGSTOP)
     t_stop = time.time()
     # held within watchdog_s: quick stop when moving (look-ahead starved, or the watchdog), or a

@@ -25,10 +25,11 @@ from .test_nodes import LATCHED, _synthesis
 
 RATE = 50  # Hz: in one test process with the nodes and the probes, a low rate keeps timing slack
 # The nodes, the probes and the executor share one GIL here: a generous look-ahead and grace keep
-# the stream's delays (seen up to 0.5 s on this VM) from stopping the cell before a fault is
+# the stream's delays (seen beyond 0.5 s on a loaded CI host) from stopping the cell before a fault is
 # injected. What is tested is the fault handling, not the stream timing.
 LOOKAHEAD_S = 0.5
-STREAM_SLACK = dict(starve_grace_s=0.5, watchdog_s=1.0)
+STREAM_SLACK = dict(starve_grace_s=1.5, watchdog_s=3.0)
+STALL_WORDS = ('starved', 'watchdog')  # the bridge's reasons for a stream stall
 
 # (injection in the simulated drive, its arguments, the undo, words the fault reason must hold)
 FAULTS = {
@@ -72,7 +73,7 @@ def _following(h, probe, rec):
         state = rec['states'][-1] if rec['states'] else {}
         if state.get('state') == 'following':
             return
-        if state.get('state') == 'fault' and any(w in state['reason'] for w in ('starved', 'watchdog')):
+        if state.get('state') == 'fault' and any(w in state['reason'] for w in STALL_WORDS):
             h.call(probe, Trigger, '/fivebar/can_bridge/recover')
         time.sleep(0.2)
     raise AssertionError(f"not following within 60 s: {rec['states'][-1] if rec['states'] else 'no state'}")
@@ -84,16 +85,47 @@ def _following(h, probe, rec):
 def test_each_fault_stops_both_names_the_cause_and_recover_resumes_cycling(cell, kind, joint):
     h, bridge, probe, rec = cell
     inject, undo, words = FAULTS[kind]
-    _following(h, probe, rec)
+    try:
+        _inject_while_moving(h, bridge, probe, rec, joint, inject, undo, words)
+        _check_held_and_named(h, probe, rec, kind, joint, words)
+    finally:  # the next case starts from healthy drives whatever happened here
+        undone = bridge.bridge.sim(joint, *undo)
+        res = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
+    assert undone[0], undone[1]
+    assert res.success, res.message
     n_events = len(rec['events'])
     end = time.monotonic() + 45.0
-    while len(rec['events']) <= n_events:  # moving through the cycle
-        assert time.monotonic() < end, f"no cycle event: {rec['states'][-1]}"
+    while len(rec['events']) <= n_events:  # cycling again (a stream stall on the way is recovered)
+        assert time.monotonic() < end, f"not cycling again after recover: {rec['states'][-1]}"
         _following(h, probe, rec)
         time.sleep(0.2)
-    ok, text = bridge.bridge.sim(joint, *inject)
-    assert ok, text
-    wait_for(lambda: rec['states'][-1]['state'] == 'fault', 5.0, f'{kind} fault')
+    wait_for(lambda: rec['diags'][-1].status[0].level == DiagnosticStatus.OK, 5.0, 'diagnostics OK again')
+
+
+def _inject_while_moving(h, bridge, probe, rec, joint, inject, undo, words, attempts=3):
+    """Inject the fault while the cell cycles and wait for the bridge's fault. A stream-stall stop
+    that beats the injection (this busy machine) is undone, recovered and the injection retried."""
+    for _ in range(attempts):
+        _following(h, probe, rec)
+        n_events = len(rec['events'])
+        end = time.monotonic() + 45.0
+        while len(rec['events']) <= n_events:  # moving through the cycle
+            assert time.monotonic() < end, f"no cycle event: {rec['states'][-1]}"
+            _following(h, probe, rec)
+            time.sleep(0.2)
+        ok, text = bridge.bridge.sim(joint, *inject)
+        assert ok, text
+        wait_for(lambda: rec['states'][-1]['state'] == 'fault', 5.0, 'fault')
+        reason = rec['states'][-1]['reason']
+        if words in reason or not any(w in reason for w in STALL_WORDS):
+            return
+        ok, text = bridge.bridge.sim(joint, *undo)
+        assert ok, text
+        time.sleep(0.5)
+    raise AssertionError(f'a stream stall beat the injection {attempts} times: {reason}')
+
+
+def _check_held_and_named(h, probe, rec, kind, joint, words):
     reason = rec['states'][-1]['reason']
     assert words in reason and joint in reason, reason
     # diagnostics name the cause and the axis
@@ -111,13 +143,3 @@ def test_each_fault_stops_both_names_the_cause_and_recover_resumes_cycling(cell,
     if kind != 'following':  # a following error is gone once the cranks stopped
         still = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
         assert not still.success and joint in still.message, still.message
-    ok, text = bridge.bridge.sim(joint, *undo)
-    assert ok, text
-    res = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
-    assert res.success, res.message
-    end = time.monotonic() + 45.0
-    while len(rec['events']) <= n_events:  # cycling again (a stream stall on the way is recovered)
-        assert time.monotonic() < end, f"not cycling again after recover: {rec['states'][-1]}"
-        _following(h, probe, rec)
-        time.sleep(0.2)
-    wait_for(lambda: rec['diags'][-1].status[0].level == DiagnosticStatus.OK, 5.0, 'diagnostics OK again')

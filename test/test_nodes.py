@@ -184,8 +184,8 @@ def test_markers_draw_the_linkage_path_crate_and_carried_package(harness, tmp_pa
     markers = _latest(harness, '/fivebar/markers', MarkerArray, qos=10)
     events = _latest(harness, '/fivebar/cycle_event', String, qos=10)
     wait_for(lambda: markers, 20.0, 'markers')
-    mech = json.loads(mechs[-1].data)['mechanism']
-    path = json.loads(mechs[-1].data)['desired_path']
+    doc = json.loads(wait_for(lambda: mechs and mechs[-1], 10.0, 'mechanism').data)
+    mech, path = doc['mechanism'], doc['desired_path']
     n0, t0 = len(markers), time.monotonic()
     carried = []
     wait_for(lambda: len(events) >= 2, 20.0, 'pick and place')

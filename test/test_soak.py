@@ -158,8 +158,11 @@ def test_the_cell_for_ten_cycles_counts_every_package_and_stays_flat(tmp_path, m
     assert cell_proc.returncode == 0, out[-3000:]
     # counters match the events exactly: every pick and place seen once, the cell's own count the same
     placed = sum(e.startswith('place') for e in events)
-    picks = sum(e == 'pick:P' for e in events)  # the next cycle's pick may come with the last boundary
-    assert placed == 2 * SOAK_CYCLES and picks in (placed, placed + 1), events
+    # the probe may join just after the first pick (the cell picks right after its start hold), and
+    # the next cycle's pick may come with the last boundary: otherwise picks and places alternate
+    seq = events[1:] if events and events[0].startswith('place') else events
+    assert placed == 2 * SOAK_CYCLES, events
+    assert all(e == 'pick:P' for e in seq[0::2]) and all(e.startswith('place') for e in seq[1::2]), events
     assert f'done after {SOAK_CYCLES} cycles, {2 * SOAK_CYCLES} packages placed' in out, out[-2000:]
     assert states[-1]['packages_placed'] == 2 * SOAK_CYCLES
     # SYNC periods missed within the budget
