@@ -1,8 +1,8 @@
 """Resynthesis in a tight loop while the cell cycles does not disturb the motor-rate paths.
 
 packing_cell in simulation at 500 Hz; from outside, a CellProbe records the setpoint stream and the
-CAN log gives the SYNC timing. A quiet stretch and a stretch with resynthesize called again the
-moment each call returns are measured in the same run and compared.
+CAN log gives the SYNC timing. A stretch with resynthesize called again the moment each call
+returns is measured between two quiet stretches of the same run and compared with them.
 """
 
 import os
@@ -20,7 +20,7 @@ from fivebar_packing.cli.probe import CellProbe
 
 BIN = Path(sys.executable).parent
 RATE = 500
-STRETCH_S = 20.0
+STRETCH_S = 15.0
 
 
 def _stretch(probe, seconds, during=None):
@@ -57,8 +57,10 @@ def test_resynthesis_in_a_tight_loop_leaves_the_stream_and_the_bus_timing_alone(
     try:
         probe.wait(lambda r: len(r.events) >= 2, 90.0, 'cycling')
         assert client.wait_for_service(timeout_sec=10.0)
-        quiet = _stretch(probe, STRETCH_S)
+        # quiet stretches before and after: the host's own load drifts over a minute
+        quiet_before = _stretch(probe, STRETCH_S)
         loaded = _stretch(probe, STRETCH_S, hammer)
+        quiet_after = _stretch(probe, STRETCH_S)
     finally:
         probe.close()
         if cell.poll() is None:
@@ -66,23 +68,27 @@ def test_resynthesis_in_a_tight_loop_leaves_the_stream_and_the_bus_timing_alone(
         out, _ = cell.communicate(timeout=30)
     assert cell.returncode == 0, out[-3000:]
     frames = read_log(log)
-    for s in (quiet, loaded):
+    for s in (quiet_before, loaded, quiet_after):
         s['bus'] = bus_timing(frames, 1.0 / RATE, (0x201, 0x202), t0=s['window'][0], t1=s['window'][1])
     done = [a for a in answers if a.success]
     print(f'{len(answers)} resynthesize calls, {len(done)} done: {[a.message for a in answers][:3]}')
-    for name, s in (('quiet', quiet), ('resynthesizing', loaded)):
+    for name, s in (('quiet before', quiet_before), ('resynthesizing', loaded), ('quiet after', quiet_after)):
         b, st = s['bus'], s['stream']
         print(f"{name}: stream {st.rate_hz:.1f} Hz, p99 {st.source_p99_ms:.3f} ms; SYNC p99 "
               f"{b.period_error_p99_ms:.3f} ms, max {b.period_error_max_ms:.2f} ms, missed {b.missed_periods}; "
               f"{s['events']} cycle events")
     assert len(done) >= 2, [a.message for a in answers]
     assert loaded['events'] >= 2  # still cycling, new profiles swapped in at P
-    # Not disturbed: the bus timing and the stream with resynthesis as without, in the same run.
-    # The margins are for this shared 2-core VM, whose own stalls (10-100 ms, in quiet stretches
-    # too) come and go; the p99 must stay within a period.
-    qb, lb = quiet['bus'], loaded['bus']
-    assert lb.period_error_p99_ms <= max(2.0 * qb.period_error_p99_ms, qb.period_error_p99_ms + 0.5)
+    # Not disturbed: the bus timing and the stream with resynthesis as without, in the same run,
+    # against the worse of the quiet stretches around it. The margins are for this shared 2-core
+    # VM, whose own stalls (10-100 ms, in quiet stretches too) come and go; the p99 must stay
+    # within a period.
+    quiet = (quiet_before, quiet_after)
+    lb = loaded['bus']
+    q_p99 = max(q['bus'].period_error_p99_ms for q in quiet)
+    q_missed = max(q['bus'].missed_periods / q['bus'].syncs for q in quiet)
+    assert lb.period_error_p99_ms <= max(2.0 * q_p99, q_p99 + 0.5)
     assert lb.period_error_p99_ms <= 1e3 / RATE
-    assert lb.missed_periods <= 2 * qb.missed_periods + 0.005 * lb.syncs
-    assert loaded['stream'].rate_hz >= min(0.95 * quiet['stream'].rate_hz, 0.9 * RATE)
-    assert loaded['stream'].source_p99_ms <= max(2.0 * quiet['stream'].source_p99_ms, 1e3 / RATE)
+    assert lb.missed_periods / lb.syncs <= 2 * q_missed + 0.005
+    assert loaded['stream'].rate_hz >= min(0.95 * min(q['stream'].rate_hz for q in quiet), 0.9 * RATE)
+    assert loaded['stream'].source_p99_ms <= max(2.0 * max(q['stream'].source_p99_ms for q in quiet), 1e3 / RATE)

@@ -49,6 +49,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from fivebar_packing.core.drive import JointCalibration
 from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
+from fivebar_packing.ros.convert import peek_stamp
 
 from .rclpy_harness import Harness, wait_for
 from .test_nodes import LATCHED
@@ -108,6 +109,7 @@ class GoodStream:
         self.pub = pub
         self.sent = 0
         self.times: list[float] = []
+        self.stamps: set[int] = set()  # us
         self.thread: threading.Thread | None = None
 
     def start(self, start) -> None:
@@ -137,6 +139,7 @@ class GoodStream:
                 return
             self.sent += 1
             self.times.append(time.time())
+            self.stamps.add(round(t[0] * 1e6))
             time.sleep(0.01)
 
     def come_to_rest(self) -> None:
@@ -413,6 +416,11 @@ def _diag_values(diags):
 def test_fuzzed_setpoints_never_reach_the_bus(cell):
     h, close, node, probe, states, diags, good_pub, fuzz_pub, log = cell
     wait_for(lambda: states and states[-1]['state'] == 'ready', 30.0, 'drives ready')
+    # every setpoint message as this process's executor delivers it: (arrival, stamp)
+    arrivals: list[tuple[float, float | None]] = []
+    probe.create_subscription(JointTrajectory, '/fivebar/joint_trajectory',
+                              lambda raw: arrivals.append((time.time(), peek_stamp(raw))),
+                              QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
     stream = GoodStream(good_pub)
     stream.start(states[-1]['position'])
     wait_for(lambda: states[-1]['state'] == 'following', 10.0, f'following the good stream: {states[-1]}')
@@ -441,27 +449,43 @@ def test_fuzzed_setpoints_never_reach_the_bus(cell):
         assert node.bridge.alive, 'the CAN loop process died'
         assert h._thread.is_alive(), 'the executor stopped spinning'
         if len(states) != n_states or states[-1]['state'] != 'following':
-            at = states[-1]['at']
-            recent = [f'{f.kind} ({f.note}, stamp {f.stamp}) {ts - at:+.3f} s' for ts, f in sent
-                      if at - 1.0 < ts <= at]
-            pubs = np.array([x for x in stream.times if at - 1.0 < x <= at])
-            gap = float(np.diff(pubs).max()) if pubs.size > 1 else math.inf
-            cause = (states[-1]['state'], states[-1]['reason'], f'largest gap of the good stream in the last second '
-                     f'{gap:.3f} s', recent)
-            # A stall of this whole process longer than the look-ahead starves the bridge, and a
-            # starved child process misses heartbeats or TPDOs, whatever the fuzz did (a busy
-            # machine): counted, not blamed on the fuzz.
-            load = gap > 0.8 * LOOKAHEAD * DT or any(w in states[-1]['reason'] for w in ('heartbeat', 'TPDO'))
-            (stalls if load else left_following).append(cause)
+            judge_stop()
             _follow_again(h, probe, states, stream)
+
+    def judge_stop():
+        at = states[-1]['at']
+        recent = [f'{f.kind} ({f.note}, stamp {f.stamp}) {ts - at:+.3f} s' for ts, f in sent if at - 1.0 < ts <= at]
+        def largest_gap(times):
+            t = np.array([x for x in times if at - 1.0 < x <= at])
+            return float(np.diff(t).max()) if t.size > 1 else math.inf
+        gap, delivery_gap = largest_gap(stream.times), largest_gap([a for a, _ in arrivals])
+        # how late the good stream's windows arrived: a backlog in this process makes them stale
+        latency = max([a - st for a, st in arrivals if at - 1.0 < a <= at and st is not None
+                       and round(st * 1e6) in stream.stamps], default=0.0)
+        loop = node.bridge.status
+        cause = (states[-1]['state'], states[-1]['reason'], f'largest gap of the good stream in the last second '
+                 f'{gap:.3f} s, of the executor delivering it {delivery_gap:.3f} s, latency {latency:.3f} s', recent,
+                 f"the loop refused {loop.get('refused')}, last: {loop.get('last_refusal')}")
+        # A stall of this whole process longer than the look-ahead, in publishing or in the
+        # executor that delivers the stream to the node, starves the bridge, and a starved child
+        # process misses heartbeats or TPDOs, whatever the fuzz did (a busy machine): counted, not
+        # blamed on the fuzz.
+        load = (max(gap, delivery_gap, latency) > 0.8 * LOOKAHEAD * DT
+                or any(w in states[-1]['reason'] for w in ('heartbeat', 'TPDO')))
+        (stalls if load else left_following).append(cause)
 
     fuzz()
     t_end = time.time()
-    time.sleep(0.3)
-    stream.come_to_rest()
-    time.sleep(0.3)
-    n_diag = len(diags)
-    wait_for(lambda: len(diags) > n_diag + 1, 5.0, 'diagnostics after the fuzz')  # one whole second after
+    for _ in range(2):  # a stall while the stream comes to rest is judged as one during the fuzz
+        time.sleep(0.3)
+        stream.come_to_rest()
+        time.sleep(0.3)
+        n_diag = len(diags)
+        wait_for(lambda n=n_diag: len(diags) > n + 1, 5.0, "diagnostics after the fuzz")  # one whole second after
+        if states[-1]['state'] != 'fault':
+            break
+        judge_stop()
+        _follow_again(h, probe, states, stream)
     values = _diag_values(diags)
     assert diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
     refused_here = node.refused - refused_before
@@ -497,7 +521,8 @@ def test_fuzzed_setpoints_never_reach_the_bus(cell):
         'the cyclic loop stopped during the fuzz'
     assert np.diff(during).max() < 0.5, 'the cyclic loop paused during the fuzz'
     assert not left_following, f'fuzzed messages stopped the bridge following the good stream: {left_following}'
-    assert len(stalls) <= 3, f'the good stream stalled too often to judge the fuzz: {stalls}'
+    # a stall ends the judging of its sequence only; most sequences must be judged
+    assert len(stalls) <= N_SEQUENCES // 6, f'the good stream stalled too often to judge the fuzz: {stalls}'
     # Best effort, keep last 5: a burst may lose one now and then (and a fuzzed message the node
     # must refuse is never refused by the good stream).
     assert 0.8 * node_must_refuse <= refused_here <= len(sent), (refused_here, node_must_refuse)

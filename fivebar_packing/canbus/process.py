@@ -25,9 +25,15 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from ..core.drive import SetpointWindow
-from .bridge import BridgeConfig, BringUpError, CanBridge
+from ..realtime import realtime_priority
+from .bridge import LOOP_PRIORITY, BridgeConfig, BringUpError, CanBridge
 
 FAULT_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'set_lag')
+# The child's other threads (pipe reader, sender, status) run SCHED_FIFO just below the loop.
+# They need the GIL only briefly, but one preempted by an ordinary task while it holds the GIL
+# would keep the loop thread waiting for as long as the machine is busy (priority inversion:
+# SYNC gaps of 10-30 ms were seen so). They sleep most of the time, so they cannot starve it.
+HELPER_PRIORITY = LOOP_PRIORITY - 1
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,7 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
             outbox.put(item)
 
     def sender() -> None:
+        realtime_priority(HELPER_PRIORITY)
         while True:
             item = outbox.get()
             try:
@@ -79,6 +86,7 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     running = True
 
     def report() -> None:
+        realtime_priority(HELPER_PRIORITY)
         n_timing = max(1, round(1.0 / status_period))  # full statistics once a second
         k = 0
         next_t = time.monotonic()
@@ -89,6 +97,7 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
             time.sleep(max(0.0, next_t - time.monotonic()))
 
     threading.Thread(target=report, name='status', daemon=True).start()
+    realtime_priority(HELPER_PRIORITY)  # this thread reads the pipe
     try:
         bridge.open()
         gc.collect()

@@ -62,6 +62,7 @@ from ..core.cycle import CellSequencer, CrateConfig, Phase
 from ..core.kinematics import mechanism_from_dict
 from ..core.motion import JOINTS, LimitError, ServoLimits
 from ..core.scene import Scene, doc_path, make_scene
+from ..realtime import realtime_priority
 from ..ros import params as prm
 from ..ros.convert import MessageError, raw_to_profile, scene_markers, scene_static_markers, setpoints_to_msg
 from ..ros.spin import run_node
@@ -79,6 +80,9 @@ STATIC_MARKERS_PERIOD_S = 1.0
 # that moves at once (jerk-limited, 0.02 rad in under 30 ms) may have left that position by the
 # time its first window reaches the bus, and the bridge would wait on for ever.
 START_HOLD_S = 0.2
+# SCHED_FIFO for the stream thread where permitted, below the CAN loop's (canbus.bridge.LOOP_PRIORITY):
+# it wakes at its deadline even when every core runs other work; it sleeps most of each period.
+STREAM_PRIORITY = 10
 # Cycling this long while the bridge still reports `ready`: it has not taken the stream up.
 BRIDGE_TAKE_UP_S = 1.0
 MAX_START_HOLD_S = 3.0
@@ -164,6 +168,7 @@ class TrajectoryNode(Node):
         self.create_service(Trigger, 'trajectory/resume', self._resume, callback_group=group)
         self.create_timer(0.2, self._publish_state, callback_group=MutuallyExclusiveCallbackGroup())
         self._running = True
+        self.stream_realtime = False  # whether the stream thread got SCHED_FIFO
         self._thread = threading.Thread(target=self._stream, name='setpoint-stream', daemon=True)
         self._thread.start()
 
@@ -380,6 +385,9 @@ class TrajectoryNode(Node):
 
     # -- the stream ---------------------------------------------------------------------------
     def _stream(self) -> None:
+        self.stream_realtime = realtime_priority(STREAM_PRIORITY)
+        if not self.stream_realtime:
+            self.get_logger().info('setpoint stream on ordinary scheduling (SCHED_FIFO needs CAP_SYS_NICE)')
         period = 1.0 / self.params.motor_rate_hz
         next_t = time.monotonic()
         while self._running and rclpy.ok(context=self.context):
