@@ -18,6 +18,7 @@ Prints a table and writes bench/results/cell.json.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import platform
@@ -36,6 +37,10 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(200 + os.getpid() % 30))
 
 from fivebar_packing.canbus.logstats import bus_timing, read_log  # noqa: E402
 from fivebar_packing.cli.probe import CellProbe, tree_usage  # noqa: E402
+
+
+def _mode(values: list[int]) -> int | None:
+    return max(set(values), key=values.count) if values else None
 
 
 def measure(rate: int, duration: float, workdir: Path, soak: bool = False, params: tuple[str, ...] = ()) -> dict:
@@ -66,6 +71,11 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
         before = [s for t, s in probe.rec.states if t <= t0]
         after = [s for t, s in probe.rec.states if t >= t1]
         follow = [f for t, f in probe.rec.following if t0 <= t <= t1]
+        # packages_placed of every cycle_state message minus the place events received before
+        # it: constant when no package is lost or doubled, but for a state that overtakes its
+        # event (two topics) or an event that overtakes its state, +-1 for a moment
+        place_t = [t for t, e in probe.rec.events if e.startswith('place')]
+        offsets = [(t, s['packages_placed'] - bisect.bisect_right(place_t, t)) for t, s in probe.rec.states]
         faults = [b for t, b in probe.rec.bridge if t0 <= t <= t1 and b.get('state') == 'fault']
     finally:
         probe.close()
@@ -93,6 +103,8 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
                    following_error_max_last_minute=max(follow[-(len(follow) // 10):] or [0.0]),
                    packages_counter_start=first.get('packages_placed'),
                    packages_counter_end=last.get('packages_placed'),
+                   counter_minus_events_first_minute=_mode([o for t, o in offsets if t0 <= t <= t0 + 60.0]),
+                   counter_minus_events_last_minute=_mode([o for t, o in offsets if t1 - 60.0 <= t <= t1]),
                    rss_samples_mb=[(round(t, 1), r / 2**20) for t, r in rss])
     return row
 
