@@ -44,25 +44,27 @@ FAULTS = {
 @pytest.fixture(scope='module')
 def cell(tmp_path_factory):
     h = Harness()
-    _synthesis(h, tmp_path_factory.mktemp('state'), cycle_s=6.0)
-    h.add(TrajectoryNode(context=h.context, parameter_overrides=[
-        Parameter('motor_rate_hz', value=RATE), Parameter('lookahead_s', value=LOOKAHEAD_S),
-        Parameter('markers_rate_hz', value=0)]))
-    bridge = h.add(CanBridgeNode(context=h.context, parameter_overrides=[
-        Parameter('channel', value='fault_matrix'), Parameter('motor_rate_hz', value=RATE),
-        *[Parameter(k, value=v) for k, v in STREAM_SLACK.items()],
-        Parameter('can_log_file', value=str(tmp_path_factory.mktemp('log') / 'can.log'))]))
-    probe = h.probe('operator')
-    rec = dict(states=[], diags=[], joints=[], events=[])
-    probe.create_subscription(String, '/fivebar/can_bridge/state', lambda m: rec['states'].append(json.loads(m.data)),
-                              LATCHED)
-    probe.create_subscription(DiagnosticArray, '/diagnostics', rec['diags'].append, 10)
-    probe.create_subscription(JointState, '/fivebar/joint_states', rec['joints'].append, 50)
-    probe.create_subscription(String, '/fivebar/cycle_event', lambda m: rec['events'].append(m.data), 50)
-    _following(h, probe, rec)
-    wait_for(lambda: len(rec['events']) >= 1, 30.0, 'cycling')
-    yield h, bridge, probe, rec
-    h.close()
+    try:  # closed whatever fails, also in the set-up (left spinning, it would slow every later test)
+        _synthesis(h, tmp_path_factory.mktemp('state'), cycle_s=6.0)
+        h.add(TrajectoryNode(context=h.context, parameter_overrides=[
+            Parameter('motor_rate_hz', value=RATE), Parameter('lookahead_s', value=LOOKAHEAD_S),
+            Parameter('markers_rate_hz', value=0)]))
+        bridge = h.add(CanBridgeNode(context=h.context, parameter_overrides=[
+            Parameter('channel', value='fault_matrix'), Parameter('motor_rate_hz', value=RATE),
+            *[Parameter(k, value=v) for k, v in STREAM_SLACK.items()],
+            Parameter('can_log_file', value=str(tmp_path_factory.mktemp('log') / 'can.log'))]))
+        probe = h.probe('operator')
+        rec = dict(states=[], diags=[], joints=[], events=[])
+        probe.create_subscription(String, '/fivebar/can_bridge/state',
+                                  lambda m: rec['states'].append(json.loads(m.data)), LATCHED)
+        probe.create_subscription(DiagnosticArray, '/diagnostics', rec['diags'].append, 10)
+        probe.create_subscription(JointState, '/fivebar/joint_states', rec['joints'].append, 50)
+        probe.create_subscription(String, '/fivebar/cycle_event', lambda m: rec['events'].append(m.data), 50)
+        _following(h, probe, rec)
+        wait_for(lambda: len(rec['events']) >= 1, 30.0, 'cycling')
+        yield h, bridge, probe, rec
+    finally:
+        h.close()
 
 
 def _following(h, probe, rec):

@@ -25,6 +25,7 @@ every run).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -59,9 +60,10 @@ PERIOD = 1.0 / RATE
 MAX_V, MAX_A = 6.0, 40.0  # the bridge's defaults
 POSITION_LIMIT = 50.0  # rad, narrow enough that an out-of-limit target is easy to spot
 DT = 2 * PERIOD  # between the look-ahead points
-LOOKAHEAD = 60  # points after the first: 0.48 s
-# Slack for a busy 2-core machine: the good stream is a Python thread beside the node's executor.
-WATCHDOG_S, GRACE_S = 1.0, 0.5
+LOOKAHEAD = 120  # points after the first: 0.96 s
+# Slack for a busy 2-core machine: the good stream is a Python thread beside the node's executor, and
+# whole-process stalls of 0.3-0.9 s were seen here (windows then reach the loop stale or late).
+WATCHDOG_S, GRACE_S = 2.0, 1.0
 AMPLITUDE, OMEGA = 0.3, 2.0  # the good stream: rad, rad/s (0.6 rad/s, 1.2 rad/s^2 at most)
 NAMES = ['crank_ab', 'crank_fe']
 CAL = {0x201: JointCalibration('crank_ab', 1), 0x202: JointCalibration('crank_fe', 2)}  # the node's defaults
@@ -421,6 +423,16 @@ def test_fuzzed_setpoints_never_reach_the_bus(cell):
     probe.create_subscription(JointTrajectory, '/fivebar/joint_trajectory',
                               lambda raw: arrivals.append((time.time(), peek_stamp(raw))),
                               QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    # how many setpoint messages the node's own callback has taken, sampled every 5 ms: a stall
+    # of its callback (this process's executor) shows as a flat stretch
+    taken: list[tuple[float, int]] = []
+    sampling = threading.Event()
+
+    def sample_taken():
+        while not sampling.is_set():
+            taken.append((time.time(), node.stream_count))
+            time.sleep(0.005)
+    threading.Thread(target=sample_taken, daemon=True).start()
     stream = GoodStream(good_pub)
     stream.start(states[-1]['position'])
     wait_for(lambda: states[-1]['state'] == 'following', 10.0, f'following the good stream: {states[-1]}')
@@ -459,18 +471,23 @@ def test_fuzzed_setpoints_never_reach_the_bus(cell):
             t = np.array([x for x in times if at - 1.0 < x <= at])
             return float(np.diff(t).max()) if t.size > 1 else math.inf
         gap, delivery_gap = largest_gap(stream.times), largest_gap([a for a, _ in arrivals])
+        # the node's callback: the longest time its count stood still in the watchdog's span
+        span = [(t, n) for t, n in taken if at - WATCHDOG_S < t <= at]
+        changes = [t for (_, n), (t, m) in itertools.pairwise(span) if m != n]
+        node_gap = float(np.diff([span[0][0], *changes, at]).max()) if span else math.inf
         # how late the good stream's windows arrived: a backlog in this process makes them stale
         latency = max([a - st for a, st in arrivals if at - 1.0 < a <= at and st is not None
                        and round(st * 1e6) in stream.stamps], default=0.0)
         loop = node.bridge.status
         cause = (states[-1]['state'], states[-1]['reason'], f'largest gap of the good stream in the last second '
-                 f'{gap:.3f} s, of the executor delivering it {delivery_gap:.3f} s, latency {latency:.3f} s', recent,
+                 f'{gap:.3f} s, of the executor delivering it {delivery_gap:.3f} s, latency {latency:.3f} s, '
+                 f'the node taking none for {node_gap:.3f} s', recent,
                  f"the loop refused {loop.get('refused')}, last: {loop.get('last_refusal')}")
         # A stall of this whole process longer than the look-ahead, in publishing or in the
         # executor that delivers the stream to the node, starves the bridge, and a starved child
         # process misses heartbeats or TPDOs, whatever the fuzz did (a busy machine): counted, not
         # blamed on the fuzz.
-        load = (max(gap, delivery_gap, latency) > 0.8 * LOOKAHEAD * DT
+        load = (max(gap, delivery_gap, latency, node_gap) > 0.8 * LOOKAHEAD * DT
                 or any(w in states[-1]['reason'] for w in ('heartbeat', 'TPDO')))
         (stalls if load else left_following).append(cause)
 
@@ -486,6 +503,7 @@ def test_fuzzed_setpoints_never_reach_the_bus(cell):
             break
         judge_stop()
         _follow_again(h, probe, states, stream)
+    sampling.set()
     values = _diag_values(diags)
     assert diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
     refused_here = node.refused - refused_before

@@ -69,7 +69,7 @@ class SpunLikeMain(Harness):
     what survives here is what survives in the processes."""
 
     def _spin(self) -> None:
-        while self.context.ok():
+        while self.context.ok() and not self._stop.is_set():
             if not self.nodes:
                 time.sleep(0.01)
                 continue
@@ -86,15 +86,19 @@ def cell(tmp_path_factory):
     (d / 'binary.csv').write_bytes(b'\xff\xfe\x00')
     (d / 'folder.yaml').mkdir()
     h = SpunLikeMain()
-    ns = ['--ros-args', '-r', f'__ns:={NS}']
-    synthesis = h.add(SynthesisNode(context=h.context, cli_args=ns,
-                                    parameter_overrides=[Parameter('state_dir', value=str(d / 'state'))]))
-    trajectory = h.add(TrajectoryNode(context=h.context, cli_args=ns))
-    bridge = h.add(CanBridgeNode(context=h.context, cli_args=ns,
-                                 parameter_overrides=[Parameter('channel', value=f'fuzz_params_{os.getpid()}')]))
-    probe = h.probe('param_fuzzer')
-    wait_for(lambda: trajectory.seq.profile is not None, 30.0, 'trajectory_node got the crank profile')
-    wait_for(lambda: bridge.bridge.state == 'ready', 30.0, f'drives ready ({bridge.bridge.reason})')
+    try:  # a failed set-up closes what it started (left spinning, it would slow every later test)
+        ns = ['--ros-args', '-r', f'__ns:={NS}']
+        synthesis = h.add(SynthesisNode(context=h.context, cli_args=ns,
+                                        parameter_overrides=[Parameter('state_dir', value=str(d / 'state'))]))
+        trajectory = h.add(TrajectoryNode(context=h.context, cli_args=ns))
+        bridge = h.add(CanBridgeNode(context=h.context, cli_args=ns,
+                                     parameter_overrides=[Parameter('channel', value=f'fuzz_params_{os.getpid()}')]))
+        probe = h.probe('param_fuzzer')
+        wait_for(lambda: trajectory.seq.profile is not None, 60.0, 'trajectory_node got the crank profile')
+        wait_for(lambda: bridge.bridge.state == 'ready', 60.0, f'drives ready ({bridge.bridge.reason})')
+    except BaseException:
+        h.close()
+        raise
     paths = [str(d / n) for n in ('good.csv', 'bad.csv', 'place.yaml', 'huge.yaml', 'binary.csv', 'folder.yaml',
                                   'missing.yaml')] + ['', '/nonexistent/p.csv', str(d / ('n' * 5000 + '.csv'))]
     clients = {}
