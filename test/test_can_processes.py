@@ -162,7 +162,9 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
     # published before the bridge's reader matched, the messages would be dropped unseen
     assert spin_for(ex, 10.0, lambda: bad_pub.get_subscription_count() >= 1), 'the bridge never matched'
     for _ in range(25):
-        for m in _bad_setpoints(time.time_ns()):
+        # stamped 50 ms ahead: the node skips unread a message stamped within 8 ms after the window
+        # it last forwarded (that window covers it), so a message stamped now may never be checked
+        for m in _bad_setpoints(time.time_ns() + 50_000_000):
             bad_pub.publish(m)
         spin_for(ex, 0.02)
 

@@ -429,7 +429,7 @@ def test_fuzzed_setpoints_never_reach_the_bus(cell):
     sampling = threading.Event()
 
     def sample_taken():
-        while not sampling.is_set():
+        while not sampling.is_set() and h._thread.is_alive():  # ends with the harness, also on a failure
             taken.append((time.time(), node.stream_count))
             time.sleep(0.005)
     threading.Thread(target=sample_taken, daemon=True).start()
