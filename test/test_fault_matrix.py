@@ -81,6 +81,16 @@ def _following(h, probe, rec):
     raise AssertionError(f"not following within 60 s: {rec['states'][-1] if rec['states'] else 'no state'}")
 
 
+def _next_event(h, probe, rec, what):
+    """Wait for a new cycle event, recovering stream-stall stops on the way."""
+    n_events = len(rec['events'])
+    end = time.monotonic() + 45.0
+    while len(rec['events']) <= n_events:
+        assert time.monotonic() < end, f"{what}: {rec['states'][-1]}"
+        _following(h, probe, rec)
+        time.sleep(0.2)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize('joint', ['crank_ab', 'crank_fe'])
 @pytest.mark.parametrize('kind', list(FAULTS))
@@ -95,12 +105,7 @@ def test_each_fault_stops_both_names_the_cause_and_recover_resumes_cycling(cell,
         res = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
     assert undone[0], undone[1]
     assert res.success, res.message
-    n_events = len(rec['events'])
-    end = time.monotonic() + 45.0
-    while len(rec['events']) <= n_events:  # cycling again (a stream stall on the way is recovered)
-        assert time.monotonic() < end, f"not cycling again after recover: {rec['states'][-1]}"
-        _following(h, probe, rec)
-        time.sleep(0.2)
+    _next_event(h, probe, rec, 'not cycling again after recover')
     wait_for(lambda: rec['diags'][-1].status[0].level == DiagnosticStatus.OK, 5.0, 'diagnostics OK again')
 
 
@@ -108,13 +113,7 @@ def _inject_while_moving(h, bridge, probe, rec, joint, inject, undo, words, atte
     """Inject the fault while the cell cycles and wait for the bridge's fault. A stream-stall stop
     that beats the injection (this busy machine) is undone, recovered and the injection retried."""
     for _ in range(attempts):
-        _following(h, probe, rec)
-        n_events = len(rec['events'])
-        end = time.monotonic() + 45.0
-        while len(rec['events']) <= n_events:  # moving through the cycle
-            assert time.monotonic() < end, f"no cycle event: {rec['states'][-1]}"
-            _following(h, probe, rec)
-            time.sleep(0.2)
+        _next_event(h, probe, rec, 'no cycle event')  # following, and moving through the cycle
         ok, text = bridge.bridge.sim(joint, *inject)
         assert ok, text
         wait_for(lambda: rec['states'][-1]['state'] == 'fault', 5.0, 'fault')

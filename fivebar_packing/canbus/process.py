@@ -12,7 +12,6 @@ dies, the pipe closes and the child stops the drives and closes the bus.
 
 from __future__ import annotations
 
-import gc
 import multiprocessing as mp
 import queue
 import signal
@@ -25,7 +24,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from ..core.drive import SetpointWindow
-from ..realtime import realtime_priority
+from ..realtime import freeze_long_lived, realtime_priority
 from .bridge import LOOP_PRIORITY, BridgeConfig, BringUpError, CanBridge
 
 FAULT_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'set_lag')
@@ -100,8 +99,7 @@ def _child_main(conn: Connection, cfg: BridgeConfig, sim: SimSpec | None, status
     realtime_priority(HELPER_PRIORITY)  # this thread reads the pipe
     try:
         bridge.open()
-        gc.collect()
-        gc.freeze()  # as in run_node: the long-lived objects out of the collector's sight
+        freeze_long_lived()  # as run_node does
     except BringUpError as exc:
         # BringUpError's text already says which step failed ('bring-up failed: ...' or the step)
         text = str(exc)

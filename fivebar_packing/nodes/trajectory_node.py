@@ -168,7 +168,6 @@ class TrajectoryNode(Node):
         self.create_service(Trigger, 'trajectory/resume', self._resume, callback_group=group)
         self.create_timer(0.2, self._publish_state, callback_group=MutuallyExclusiveCallbackGroup())
         self._running = True
-        self.stream_realtime = False  # whether the stream thread got SCHED_FIFO
         self._thread = threading.Thread(target=self._stream, name='setpoint-stream', daemon=True)
         self._thread.start()
 
@@ -385,8 +384,7 @@ class TrajectoryNode(Node):
 
     # -- the stream ---------------------------------------------------------------------------
     def _stream(self) -> None:
-        self.stream_realtime = realtime_priority(STREAM_PRIORITY)
-        if not self.stream_realtime:
+        if not realtime_priority(STREAM_PRIORITY):
             self.get_logger().info('setpoint stream on ordinary scheduling (SCHED_FIFO needs CAP_SYS_NICE)')
         period = 1.0 / self.params.motor_rate_hz
         next_t = time.monotonic()

@@ -3,13 +3,14 @@ the nodes' shared main()."""
 
 from __future__ import annotations
 
-import gc
 import sys
 from collections.abc import Callable
 
 import rclpy
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
+
+from ..realtime import freeze_long_lived
 
 
 def spin(executor: Executor, node: Node) -> None:
@@ -53,11 +54,7 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
         node = make_node()
         executor = make_executor()
         executor.add_node(node)
-        # Everything made so far (modules, the node, its start-up data) lives as long as the
-        # process: out of the collector's sight, a full collection no longer walks it. A full
-        # collection holds the GIL, and a long one stalls the motor-rate threads.
-        gc.collect()
-        gc.freeze()
+        freeze_long_lived()
         spin(executor, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
