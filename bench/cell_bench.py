@@ -8,7 +8,10 @@ set on trajectory_node and can_bridge_node), waits until the cell cycles, and th
   * the CAN log of the same stretch: SYNC period error, missed periods, RPDOs missing or late,
     estimated bus load at 1 Mbit/s (worst-case bit stuffing) and the rate that would fill it;
   * the bridge's diagnostics: setpoint age at the RPDO (SYNC time - newest setpoint stamp);
-  * CPU use of the whole packing_cell process tree (100 % = one core).
+  * CPU use of the whole packing_cell process tree (100 % = one core);
+  * the machine's floor over the same stretch: a bare loop on the same absolute deadlines and
+    SCHED_FIFO priority as the motor core (`_motor_core.measure_floor`), doing nothing but wake.
+    A host stall shows in both; what the core adds is the difference.
 Prints a table and writes bench/results/cell.json.
 
   .venv/bin/python bench/cell_bench.py [--rates 250 500 1000] [--duration 30]
@@ -26,6 +29,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -35,6 +39,7 @@ BIN = Path(sys.executable).parent
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(200 + os.getpid() % 30))
 
+from fivebar_packing import _motor_core  # noqa: E402
 from fivebar_packing.canbus.logstats import bus_timing, read_log  # noqa: E402
 from fivebar_packing.cli.probe import CellProbe, tree_usage  # noqa: E402
 
@@ -58,6 +63,10 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
         time.sleep(2.0)
         cpu0, rss0 = tree_usage(cell.pid)
         bus0 = probe.bus_values()
+        floor: list = []
+        floor_thread = threading.Thread(target=lambda: floor.append(
+            _motor_core.measure_floor(1.0 / rate, duration, 20)), daemon=True)
+        floor_thread.start()
         t0, w0 = time.monotonic(), time.time()
         rss = [(0.0, rss0)]
         while time.monotonic() - t0 < duration:
@@ -65,6 +74,7 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
             rss.append((time.monotonic() - t0, tree_usage(cell.pid)[1]))
         t1, w1 = time.monotonic(), time.time()
         cpu1, _ = tree_usage(cell.pid)
+        floor_thread.join(duration + 10.0)
         bus1 = probe.bus_values()
         stream = probe.stream_stats(t0, t1, 1.0 / rate)
         events = [e for t, e in probe.rec.events if t0 <= t <= t1]
@@ -92,7 +102,7 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
                realtime=bus1.get('realtime', ''), cpu_percent=100.0 * (cpu1 - cpu0) / (t1 - t0),
                rss_start_mb=rss[0][1] / 2**20, rss_end_mb=rss[-1][1] / 2**20,
                pick_place_events=len(events), bridge_faults=[f.get('reason', '') for f in faults],
-               exit_code=cell.returncode)
+               exit_code=cell.returncode, floor=floor_stats(floor[0] if floor else [], 1.0 / rate))
     if soak:
         # counters against events: each place event is one package; the cycle_state counters
         # must move by exactly as many
@@ -107,6 +117,17 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
                    counter_minus_events_last_minute=_mode([o for t, o in offsets if t1 - 60.0 <= t <= t1]),
                    rss_samples_mb=[(round(t, 1), r / 2**20) for t, r in rss])
     return row
+
+
+def floor_stats(late_ns, period: float) -> dict:
+    """p50/p99/max wake-up lateness (ms) of the floor loop, and its periods missed (late by one or more)."""
+    if len(late_ns) == 0:
+        return dict(p50_ms=float('nan'), p99_ms=float('nan'), max_ms=float('nan'), missed_periods=0, periods=0)
+    late = sorted(int(x) for x in late_ns)
+    def q(p: float) -> float:
+        return late[min(len(late) - 1, int(p * len(late)))] * 1e-6
+    return dict(p50_ms=q(0.50), p99_ms=q(0.99), max_ms=late[-1] * 1e-6,
+                missed_periods=sum(x // round(period * 1e9) for x in late), periods=len(late))
 
 
 def main() -> None:
@@ -139,16 +160,19 @@ def print_row(r: dict) -> None:
 
 def table(rows: list[dict]) -> str:
     head = ('| rate | stream rate | stream p50/p99/max (ms) | SYNC p50/p99/max (ms) | missed periods | '
-            'RPDO missing/late | setpoint age p50/p99 (ms) | bus load | bus limit | CPU |')
+            'RPDO missing/late | setpoint age p50/p99 (ms) | bus load | bus limit | CPU | '
+            'floor p50/p99/max (ms) | floor missed | stops |')
     lines = [head, '|' + '---|' * (head.count('|') - 1)]
     for r in rows:
-        s, b = r['stream'], r['bus']
+        s, b, f = r['stream'], r['bus'], r.get('floor') or floor_stats([], 1.0)
         lines.append(
             f"| {r['rate_hz']} Hz | {s['rate_hz']:.1f} Hz | {s['source_p50_ms']:.3f} / {s['source_p99_ms']:.3f} / "
             f"{s['source_max_ms']:.2f} | {b['period_error_p50_ms']:.3f} / {b['period_error_p99_ms']:.3f} / "
             f"{b['period_error_max_ms']:.2f} | {b['missed_periods']} in {b['syncs']} | {b['rpdo_missing']} / "
             f"{b['rpdo_late']} | {r['setpoint_age_p50_ms']:.2f} / {r['setpoint_age_p99_ms']:.2f} | "
-            f"{100 * b['bus_load']:.1f} % | {b['max_rate_hz']:.0f} Hz | {r['cpu_percent']:.0f} % |")
+            f"{100 * b['bus_load']:.1f} % | {b['max_rate_hz']:.0f} Hz | {r['cpu_percent']:.0f} % | "
+            f"{f['p50_ms']:.3f} / {f['p99_ms']:.3f} / {f['max_ms']:.2f} | {f['missed_periods']} | "
+            f"{len(r['bridge_faults'])} |")
     return '\n'.join(lines)
 
 

@@ -1,13 +1,28 @@
 """Serialized setpoint messages to checked windows (ros/convert.py)."""
 
+import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from fivebar_packing.core.drive import JointLimits, SetpointError
-from fivebar_packing.ros.convert import MessageError, msg_to_profile, peek_stamp, raw_to_profile, raw_to_window
+from fivebar_packing.ros.convert import (
+    CdrPoint,
+    CdrTrajectory,
+    MessageError,
+    SetpointsCdr,
+    _trajectory_writer,
+    cdr_to_trajectory,
+    msg_to_profile,
+    peek_stamp,
+    raw_to_profile,
+    raw_to_window,
+    setpoints_to_msg,
+    trajectory_to_cdr,
+)
 
 NAMES = ('crank_ab', 'crank_fe')
 
@@ -82,3 +97,57 @@ def test_a_cut_or_garbled_profile_is_refused_never_a_crash(data):
         raw_to_profile(garbled)
     except MessageError:
         pass
+
+
+# -- the CDR encoder beside the decoder, against rclpy's own serialization ----------------------
+def _plain(msg):
+    pts = [CdrPoint(list(p.positions), list(p.velocities), list(p.accelerations), list(p.effort),
+                    (p.time_from_start.sec, p.time_from_start.nanosec)) for p in msg.points]
+    return CdrTrajectory((msg.header.stamp.sec, msg.header.stamp.nanosec), msg.header.frame_id,
+                         list(msg.joint_names), pts)
+
+
+def _assert_same_bytes(mine, theirs):
+    """Equal byte for byte where the value lies: rclpy leaves padding unset, and its buffer may
+    run on past the value with unset bytes (its size estimate is generous)."""
+    padding = set(_trajectory_writer(cdr_to_trajectory(mine))[0].padding)
+    assert len(theirs) >= len(mine)
+    assert [i for i in range(len(mine)) if mine[i] != theirs[i] and i not in padding] == []
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(_trajectories(), st.integers(0, 999_999_999))
+def test_the_encoder_writes_what_rclpy_writes_and_both_read_it_back(msg, nanosec):
+    msg.header.stamp.nanosec = nanosec
+    theirs = serialize_message(msg)
+    mine = trajectory_to_cdr(_plain(msg))
+    _assert_same_bytes(mine, theirs)
+    assert deserialize_message(mine, JointTrajectory) == msg
+    back = cdr_to_trajectory(theirs)
+    assert back.stamp == (msg.header.stamp.sec, nanosec) and back.frame_id == msg.header.frame_id
+    assert back.joint_names == list(msg.joint_names)
+    assert [[list(getattr(b, f)) for f in ('positions', 'velocities', 'accelerations', 'effort')]
+            + [b.time_from_start] for b in back.points] == \
+        [[list(getattr(p, f)) for f in ('positions', 'velocities', 'accelerations', 'effort')]
+         + [(p.time_from_start.sec, p.time_from_start.nanosec)] for p in msg.points]
+    assert trajectory_to_cdr(back) == mine
+
+
+doubles = st.floats(allow_nan=False, allow_infinity=True, width=64)
+
+
+@settings(derandomize=True, max_examples=150, deadline=None)
+@given(st.data(), st.integers(1, 60), st.sampled_from([0.001, 0.002, 0.004, 0.0025, 0.02, 1 / 3]),
+       st.sampled_from([('crank_ab', 'crank_fe'), ('a',), ('x', 'bé', 'abcdefg')]), st.integers(1, 4))
+def test_the_setpoint_template_is_setpoints_to_msg_serialized(data, n_points, step, names, batch):
+    ns = np.array(data.draw(st.lists(st.integers(0, 2**31 * 10**9 - 1), min_size=batch, max_size=batch)))
+    shape = (batch, n_points, 2)
+    pos, vel, acc = (np.array(data.draw(st.lists(doubles, min_size=batch * n_points * 2,
+                                                 max_size=batch * n_points * 2))).reshape(shape) for _ in range(3))
+    out = SetpointsCdr(n_points, step, names).encode(ns, pos, vel, acc)
+    for i in range(batch):
+        stamp = Time(sec=int(ns[i]) // 10**9, nanosec=int(ns[i]) % 10**9)
+        msg = setpoints_to_msg(stamp, pos[i], vel[i], acc[i], step, names)
+        mine = out[i].tobytes()
+        _assert_same_bytes(mine, serialize_message(msg))
+        assert deserialize_message(mine, JointTrajectory) == msg

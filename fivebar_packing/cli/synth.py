@@ -29,6 +29,7 @@ from ..core.profile import ProfileSettings
 from ..core.synthesis import Stage1Choice, SynthesisError, SynthesisSettings, evaluate_stage1, evaluate_stage2
 
 PROG = 'fivebar-synth'
+EXIT_REQUIREMENTS = 3  # no candidate meets the requirements (result.json says which are unmet)
 
 
 class UsageError(Exception):
@@ -247,7 +248,9 @@ def _check_out(out: Path) -> None:
 def _cmd_run(args: argparse.Namespace) -> int:
     path = _load(args.points)
     synth = SynthesisSettings(pop_size=args.pop, n_gen=args.gens, seed=args.seed, vel_std_limit=args.vel_std_limit)
-    profile = ProfileSettings(cycle_s=args.cycle_s)
+    # The cranks stop at P, M and N: the suction cup grasps and releases vertically and never
+    # rounds the corner at P below the conveyor plane.
+    profile = ProfileSettings(cycle_s=args.cycle_s, stop_points=True)
     out: Path = args.out
     _check_out(out)
     t0 = time.perf_counter()
@@ -268,12 +271,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         plots.plot_fronts(doc, comp, out)
         plots.plot_profiles(doc, out)
         plots.plot_path(doc, dense, out)
+    met = doc['metrics']
     if not args.quiet:
         print(_table(comp, doc))
-        met = doc['metrics']
         status = 'met' if met['requirements_met'] else 'NOT met: ' + '; '.join(met['requirement_failures'])
         print(f'requirements {status}')
         print(f'synthesis took {elapsed:.2f} s; wrote {out / "result.json"}')
+    if not met['requirements_met']:
+        # Even when quiet: a caller must see why the result is not to be used.
+        for text in met['requirement_failures']:
+            print(f'{PROG}: requirement not met: {text}', file=sys.stderr)
+        return EXIT_REQUIREMENTS
     return 0
 
 

@@ -23,7 +23,7 @@ import yaml
 from . import profile as prof
 from .kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from .motion import CycleEvent, CycleProfile, ServoLimits, check_profile
-from .pipeline import cycle_profile, profile_for_mechanism, synthesize
+from .pipeline import Requirements, cycle_profile, profile_for_mechanism, synthesize
 from .points import DesiredPath, PointsError, default_points_file, load_points
 from .scene import path_doc
 from .synthesis import SynthesisError, SynthesisSettings
@@ -96,13 +96,23 @@ def doc_mechanism(doc: dict[str, Any]) -> Mechanism:
 
 
 def run_request(req: CellRequest, progress: Any = None) -> dict[str, Any]:
-    """Full synthesis (paper-comparison timing for the selection), then the cell profile."""
+    """Full synthesis with the requirements checked on the cell profile itself (stops, dwells,
+    servo limits); SynthesisError names the unmet requirements when no candidate meets them."""
     path = req.path()
     synth = SynthesisSettings(pop_size=req.population, n_gen=req.generations, seed=req.seed)
-    res = synthesize(path, synth, prof.ProfileSettings(), progress=progress)
+    # With cycle_s auto the profile is retimed within the limits below, and checked there.
+    reqs = Requirements(max_reversals=synth.max_reversals, vel_std=None, acc_std=None,
+                        limits=req.limits if req.cycle_s is not None else None)
+    res = synthesize(path, synth, req.profile_settings(), progress=progress, requirements=reqs)
+    if not res.metrics['requirements_met']:
+        raise SynthesisError('requirements not met: ' + '; '.join(res.metrics['requirement_failures']))
     if progress is not None:
         progress('cell profile', 0, 1)
-    profile, metrics = _cell_profile(path, res.mechanism, res.branch_ab, res.branch_fe, req)
+    profile = cycle_profile(path, res.profile)
+    if req.cycle_s is None:
+        profile = time_optimal(profile, req.limits)
+    check_profile(profile, req.limits)
+    metrics = {k: v for k, v in res.metrics.items() if k not in ('selection', 'requirement_checks')}
     metrics['selection_metrics'] = {k: res.metrics[k] for k in ('rmse_mm', 'requirements_met', 'total_length_mm')}
     return state_doc(res.mechanism, res.branch_ab, res.branch_fe, profile, metrics, 'synthesis', path)
 

@@ -2,8 +2,13 @@
 
 `CellSequencer` turns a cycle profile and start/stop/resume commands into setpoints at any time,
 as a plan of segments (hold, jerk-limited move, cycling). Advancing it past P/M/N arrivals
-yields the cycle events; it counts cycles and packages and pauses at P when the crate is full.
+yields the cycle events; it counts packages and pauses at P when the crate is full.
 It is ROS-free and deterministic: time is passed in, never read.
+
+A double cycle places two packages, so `cycles` is packages placed // 2: a stop, fault or
+recovery restarts from P (the interrupted cycle's places stay counted, its pick is not repeated
+while carrying), and counting arrivals at the cycle boundary instead lost a cycle with each
+restart (that is how 3 counted cycles once took 22 packages).
 """
 
 from __future__ import annotations
@@ -67,16 +72,30 @@ class CellSequencer:
         self.limits = limits
         self.crate = crate
         p = np.zeros(2) if initial is None else np.asarray(initial, dtype=float)
+        self.revision = 0  # counts changes of the plan: setpoints computed ahead hold while it stays
         self._seg = _Segment(t0=0.0, kind='hold', hold=p)
         self.phase = Phase.IDLE
         self.profile: CycleProfile | None = None
         self._pending: CycleProfile | None = None
         self._last_t: float | None = None
-        self.cycles = 0
         self.packages = 0
         self.in_crate = 0
         self.crate_full = False
         self.last_event = ''
+
+    @property
+    def _seg(self) -> _Segment:
+        return self._segment
+
+    @_seg.setter
+    def _seg(self, seg: _Segment) -> None:
+        self._segment = seg
+        self.revision += 1
+
+    @property
+    def cycles(self) -> int:
+        """Double cycles placed: two packages each, however often a restart went back to P."""
+        return self.packages // 2
 
     # -- commands ---------------------------------------------------------------------------
     def offer_profile(self, profile: CycleProfile) -> None:
@@ -180,6 +199,10 @@ class CellSequencer:
             assert seg.profile is not None and seg.offset is not None
             p, v, a = seg.profile.sample(ts - seg.t0)
             return (p + seg.offset[:, None]).T, v.T, a.T
+        if seg.kind == 'hold':
+            assert seg.hold is not None
+            zeros = np.zeros((np.size(ts), 2))
+            return np.broadcast_to(seg.hold, zeros.shape).copy(), zeros, zeros.copy()
         sps = [self.setpoint(float(t)) for t in ts]
         return (np.array([s.pos for s in sps]), np.array([s.vel for s in sps]), np.array([s.acc for s in sps]))
 
@@ -238,7 +261,6 @@ class CellSequencer:
                     self._count(ev.name)
             if now < end:
                 return events
-            self.cycles += 1
             seg.offset = seg.offset + seg.profile.winding
             seg.t0 = end
             start = self._cycle_setpoint(seg.profile, seg.offset, 0.0)

@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 
 from . import profile as prof
+from .geometry import COLLISION_TOLERANCE_MM, CellBounds, bounds_from_path, collision_depths
 from .kinematics import Mechanism, count_reversals, dyad_inverse, forward
-from .motion import CycleEvent, CycleProfile
+from .motion import CycleEvent, CycleProfile, ServoLimits, finite_difference_peaks
 from .points import DesiredPath
 from .selection import GraCResult, gra_c
 from .synthesis import (
@@ -85,6 +86,169 @@ def _jacobian(mech: Mechanism, th1: np.ndarray, th5: np.ndarray, eps: float = 1e
     return np.stack([(c1p - c1m) / (2 * eps), (c5p - c5m) / (2 * eps)], axis=-1)
 
 
+def _ik(mech: Mechanism, target: np.ndarray, start: np.ndarray, iters: int = 40) -> tuple[np.ndarray, bool]:
+    """Crank angles (2, m) that put C on target (m, 2), by Newton's method from start (2, m)."""
+    th = start.astype(float).copy()
+    for _ in range(iters):
+        pose = forward(mech, th[0], th[1])
+        r = pose.C - target
+        if not pose.assembles.all() or not np.isfinite(r).all():
+            return th, False
+        if np.abs(r).max() < 1e-9:
+            return th, True
+        jac = _jacobian(mech, th[0], th[1])
+        try:
+            th = th - np.linalg.solve(jac, r[..., None])[..., 0].T
+        except np.linalg.LinAlgError:
+            return th, False
+    pose = forward(mech, th[0], th[1])
+    return th, bool(pose.assembles.all() and np.abs(pose.C - target).max() < 1e-6)
+
+
+@dataclass(frozen=True)
+class ChordPiece:
+    """A step next to a stop on which the suction cup moves along the straight chord.
+
+    sigma(v) = (3 - lam) v^2 + (lam - 2) v^3 is the fraction of the chord covered, v the
+    fraction of the step's time counted from the stop: at rest at the stop, lam at the far end.
+    """
+
+    step: int
+    stop_first: bool
+    c_stop: np.ndarray
+    c_far: np.ndarray
+    th_stop: np.ndarray
+    th_far: np.ndarray
+    lam: float
+
+
+def _chord_angles(mech: Mechanism, pc: ChordPiece, sigma: np.ndarray) -> tuple[np.ndarray, bool]:
+    target = pc.c_stop[None] + sigma[:, None] * (pc.c_far - pc.c_stop)[None]
+    start = pc.th_stop[:, None] + sigma[None] * (pc.th_far - pc.th_stop)[:, None]
+    return _ik(mech, target, start)
+
+
+def _chord_pieces(mech: Mechanism, knots: prof.Knots, tl: prof.Timeline, y: np.ndarray,
+                  winds: tuple[float, float]) -> tuple[list[ChordPiece], np.ndarray]:
+    """Chord pieces at the stops (P, M, N) and the knot velocities they fix (NaN elsewhere).
+
+    A joint-space cubic between a stop and its neighbour may sweep the cup several mm below P or
+    the crate's rim; on the chord it cannot. A piece is used only where inverse kinematics holds
+    all along the chord and both cranks move monotonically on it (no reversal added).
+    """
+    K = knots.key.size
+    stops = {int(k) for k in knots.stop_knots}
+    delta = prof.knot_steps(y, np.asarray(winds, dtype=float))
+    spl = prof.fit_splines(knots, tl, y, np.asarray(winds))
+    w = delta / tl.h - tl.h * (2 * spl.m0 + spl.m1) / 6
+    locked = np.full((2, K), np.nan)
+    pieces: list[ChordPiece] = []
+    grid = np.linspace(0.0, 1.0, 65)
+    for k in sorted(stops):
+        for step, far, stop_first in ((k, (k + 1) % K, True), ((k - 1) % K, (k - 1) % K, False)):
+            if far in stops or any(p.step == step for p in pieces):
+                continue
+            th0, th1 = y[:, step], y[:, step] + delta[:, step]
+            th_stop, th_far = (th0, th1) if stop_first else (th1, th0)
+            ends = forward(mech, np.array([th_stop[0], th_far[0]]), np.array([th_stop[1], th_far[1]])).C
+            pc = ChordPiece(step=step, stop_first=stop_first, c_stop=ends[0], c_far=ends[1], th_stop=th_stop,
+                            th_far=th_far, lam=0.0)
+            th, ok = _chord_angles(mech, pc, grid)
+            steps = np.diff(th, axis=1)
+            if not ok or not ((steps >= -1e-12).all(axis=1) | (steps <= 1e-12).all(axis=1)).all():
+                continue
+            g = np.linalg.solve(_jacobian(mech, th_far[:1], th_far[1:])[0], pc.c_far - pc.c_stop)  # d theta / d sigma
+            sgn = 1.0 if stop_first else -1.0
+            gg = float(g @ g)
+            lam = float(np.clip(sgn * tl.h[step] * float(w[:, far] @ g) / gg, 0.0, 3.0)) if gg > 0 else 0.0
+            pieces.append(ChordPiece(step=step, stop_first=stop_first, c_stop=pc.c_stop, c_far=pc.c_far,
+                                     th_stop=th_stop, th_far=th_far, lam=lam))
+            locked[:, far] = sgn * g * lam / tl.h[step]
+            locked[:, k] = 0.0
+    return pieces, locked
+
+
+def _clear_far_velocities(mech: Mechanism, knots: prof.Knots, tl: prof.Timeline, y: np.ndarray,
+                          winds: tuple[float, float], cell: CellBounds, locked: np.ndarray,
+                          chord_steps: set[int]) -> np.ndarray:
+    """Far-knot velocities of the other pieces next to a stop that keep the cup clear of the cell.
+
+    Leaving (or reaching) a stop, the cup's path on the cubic depends on the crank velocities at
+    the far knot. Near a stretched or folded pose of dyad AB-BC (P often is one) the spline's
+    own velocities can sweep it below the conveyor plane. Each crank's far velocity, as a ratio
+    r to its step's mean speed (0..3 keeps the piece monotone), is tried on a 0.5 grid nearest
+    the spline's first, until the piece is clear, and it and the next piece are monotone; where
+    none is, the spline's stays and verify reports the collision.
+    """
+    K = knots.key.size
+    stops = {int(k) for k in knots.stop_knots}
+    w_all = np.asarray(winds, dtype=float)
+    delta = prof.knot_steps(y, w_all)
+    spl = prof.fit_splines(knots, tl, y, w_all)
+    w = delta / tl.h - tl.h * (2 * spl.m0 + spl.m1) / 6
+    u = np.linspace(0.0, 1.0, 241)
+    out = locked.copy()
+    for k in sorted(stops):
+        for step, far, stop_first in ((k, (k + 1) % K, True), ((k - 1) % K, (k - 1) % K, False)):
+            if far in stops or step in chord_steps or np.isfinite(out[:, far]).any():
+                continue
+            h = float(tl.h[step])
+            dl = delta[:, step]
+            nxt = far if stop_first else (far - 1) % K  # the other step at the far knot
+            with np.errstate(divide='ignore', invalid='ignore'):
+                r0 = np.clip(np.where(dl != 0, w[:, far] * h / dl, 0.0), 0.0, 3.0)
+            grid = np.array([(r1, r5) for r1 in np.arange(0.0, 3.01, 0.5) for r5 in np.arange(0.0, 3.01, 0.5)])
+            order = np.argsort(np.hypot(*(grid - r0).T), kind='stable')
+            for r in np.vstack([r0, grid[order]]):
+                vf = r * dl  # far-knot velocity times h: monotone on this piece for r in 0..3
+                wa, wb = w * tl.h, np.roll(w, -1, axis=-1) * tl.h
+                if stop_first:
+                    a, b = np.zeros(2), vf
+                    wa[:, step], wb[:, step], wa[:, nxt] = a, b, vf / h * tl.h[nxt]
+                else:
+                    a, b = vf, np.zeros(2)
+                    wa[:, step], wb[:, step], wb[:, nxt] = a, b, vf / h * tl.h[nxt]
+                if prof._bad_steps(delta, wa, wb)[:, [step, nxt]].any():
+                    continue
+                th = (y[:, step, None] + dl[:, None] * (3 * u**2 - 2 * u**3) + a[:, None] * (u - 2 * u**2 + u**3)
+                      + b[:, None] * (u**3 - u**2))
+                pose = forward(mech, th[0], th[1])
+                if pose.assembles.all() and max(collision_depths(pose.C, cell).values()) <= COLLISION_TOLERANCE_MM:
+                    out[:, far] = vf / h
+                    out[:, k] = 0.0
+                    break
+    return out
+
+
+def _sample_chords(mech: Mechanism, tl: prof.Timeline, pieces: list[ChordPiece], samples: prof.Samples) -> prof.Samples:
+    """The dense samples with the chord pieces' motion in place of the cubic's."""
+    th, om, al = samples.theta.copy(), samples.omega.copy(), samples.alpha.copy()
+    eps = 1e-3
+    for pc in pieces:
+        h = float(tl.h[pc.step])
+        t0 = float(tl.depart_t[pc.step])
+        idx = np.flatnonzero((samples.t >= t0) & (samples.t < t0 + h))
+        if idx.size == 0:
+            continue
+        u = (samples.t[idx] - t0) / h
+        v = u if pc.stop_first else 1.0 - u
+        lam = pc.lam
+        sig = (3 - lam) * v**2 + (lam - 2) * v**3
+        ds = (2 * (3 - lam) * v + 3 * (lam - 2) * v**2) * (1.0 if pc.stop_first else -1.0)
+        dds = 2 * (3 - lam) + 6 * (lam - 2) * v
+        a, ok_a = _chord_angles(mech, pc, sig)
+        lo, ok_l = _chord_angles(mech, pc, sig - eps)
+        hi, ok_h = _chord_angles(mech, pc, sig + eps)
+        if not (ok_a and ok_l and ok_h):
+            continue
+        d1 = (hi - lo) / (2 * eps)
+        d2 = (hi - 2 * a + lo) / eps**2
+        th[:, idx] = a
+        om[:, idx] = d1 * ds / h
+        al[:, idx] = d2 * (ds / h) ** 2 + d1 * dds / h**2
+    return prof.Samples(t=samples.t, theta=th, omega=om, alpha=al)
+
+
 def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: np.ndarray,
                 settings: prof.ProfileSettings) -> CrankProfile:
     """Time allocation, relaxed fit at the secondary points and dense sampling of both cranks."""
@@ -107,7 +271,15 @@ def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: 
         y = fit.y
         if settings.optimise_timing:
             tl = prof.make_timeline(prof.optimise_durations(knots, y, winds, motion_s, tl.h), knots)
-    samples = prof.sample_profile(knots, tl, y, winds, settings.samples)
+    pieces: list[ChordPiece] = []
+    locked = None
+    if knots.stop_knots.size:
+        pieces, locked = _chord_pieces(mech, knots, tl, y, winds)
+        locked = _clear_far_velocities(mech, knots, tl, y, winds, path.cell or bounds_from_path(path), locked,
+                                       {p.step for p in pieces})
+    samples = prof.sample_profile(knots, tl, y, winds, settings.samples, locked=locked)
+    if pieces:
+        samples = _sample_chords(mech, tl, pieces, samples)
     kop = knots.knot_of_point
     point_t = tl.knot_t[kop].copy()
     point_t[-1] = tl.knot_t[-1]  # the closing P is passed at the end of the cycle
@@ -161,6 +333,11 @@ def verify(path: DesiredPath, mech: Mechanism, cp: CrankProfile) -> dict[str, An
 
     stats = {'theta1': crank_stats(0), 'theta5': crank_stats(1)}
     deviation = polyline_distance(dense.C, path.xy)
+    cell = path.cell or bounds_from_path(path)
+    cyc = cycle_profile(path, cp)
+    peaks = finite_difference_peaks(cyc.t, cyc.pos)
+    peak_acc_samples = np.abs(cyc.acc).max(axis=1)
+    jerk = np.abs(np.diff(cyc.acc, axis=1) / np.diff(cyc.t)).max(axis=1)
     dense_theta = cp.samples.theta
     closed = np.concatenate([dense_theta, dense_theta[:, :1] + np.array(cp.winds)[:, None]], axis=1)
     return dict(
@@ -174,6 +351,11 @@ def verify(path: DesiredPath, mech: Mechanism, cp: CrankProfile) -> dict[str, An
         path_max_deviation_mm=float(deviation.max()),
         path_below_pick_mm=float(max(0.0, path.xy[0, 1] - dense.C[near_pick(dense.C, path.xy[0]), 1].min())),
         reversals={'theta1': int(count_reversals(closed[:1])[0]), 'theta5': int(count_reversals(closed[1:])[0])},
+        collision_mm=collision_depths(dense.C, cell),
+        cell=dict(crate_x0_mm=cell.crate_x0, crate_x1_mm=cell.crate_x1, rim_y_mm=cell.rim_y, source=cell.source),
+        crank_clearance_mm=float(mech.yA - mech.L1),
+        servo_peaks={'velocity': np.abs(cyc.vel).max(axis=1).tolist(),
+                     'acceleration': np.maximum(peak_acc_samples, peaks[1]).tolist(), 'jerk': jerk.tolist()},
         cycle_s=T,
         crank=stats,
         crank_at_paper_timing={k: at_paper_timing(v) for k, v in stats.items()},
@@ -185,6 +367,9 @@ def _stage(front: Front, stage: str) -> StageResult:
     if front.F.shape[0] == 0:
         raise SynthesisError(f'{stage}: empty Pareto front')
     return StageResult(front=front, gra=gra_c(front.X, front.F))
+
+
+DEFAULT_LIMITS = ServoLimits()
 
 
 @dataclass(frozen=True)
@@ -199,6 +384,9 @@ class Requirements:
 
     rmse_mm: float = 0.74
     key_error_mm: float = 0.05
+    crank_clearance_mm: float = 60.0  # Eq. 16: yA - L1 > clearance
+    collision_mm: float = COLLISION_TOLERANCE_MM  # below the conveyor plane at P, or the crate's rim
+    limits: ServoLimits | None = DEFAULT_LIMITS  # the servos' limits on the dense profile
     vel_std: float | None = prof.REF_VEL_STD
     acc_std: float | None = prof.REF_ACC_STD
     max_reversals: int = 4
@@ -209,24 +397,52 @@ class Requirements:
     stage1_tries: int = 3  # full stage-2 runs on screened stage-1 candidates
 
 
-def requirement_failures(metrics: dict[str, Any], req: Requirements) -> list[str]:
-    """Names of the requirements a verified mechanism misses (empty: all met)."""
-    out = []
-    if not metrics['assembles']:
-        out.append('linkage does not assemble over the whole cycle')
-    if metrics['rmse_mm'] > req.rmse_mm:
-        out.append(f"path RMSE {metrics['rmse_mm']:.3f} mm > {req.rmse_mm} mm")
-    if metrics['key_max_error_mm'] > req.key_error_mm:
-        out.append(f"key point error {metrics['key_max_error_mm']:.3f} mm > {req.key_error_mm} mm")
+def requirement_checks(metrics: dict[str, Any], req: Requirements) -> list[dict[str, Any]]:
+    """Every requirement with its figure, its limit and whether it is met (dense profile)."""
+    out: list[dict[str, Any]] = []
+
+    def add(name: str, value: float, limit: float, unit: str, met: bool, text: str) -> None:
+        out.append(dict(name=name, value=value, limit=limit, unit=unit, met=bool(met), text=text))
+
+    add('assembles', float(metrics['assembles']), 1.0, '', metrics['assembles'],
+        'linkage does not assemble over the whole cycle')
+    add('rmse', metrics['rmse_mm'], req.rmse_mm, 'mm', metrics['rmse_mm'] <= req.rmse_mm,
+        f"path RMSE {metrics['rmse_mm']:.3f} mm > {req.rmse_mm} mm")
+    add('key_points', metrics['key_max_error_mm'], req.key_error_mm, 'mm',
+        metrics['key_max_error_mm'] <= req.key_error_mm,
+        f"key point error {metrics['key_max_error_mm']:.3f} mm > {req.key_error_mm} mm")
     for crank, n in metrics['reversals'].items():
-        if n > req.max_reversals:
-            out.append(f'{crank} reverses {n} times > {req.max_reversals}')
+        add(f'reversals_{crank}', n, req.max_reversals, '', n <= req.max_reversals,
+            f'{crank} reverses {n} times > {req.max_reversals}')
+    if 'crank_clearance_mm' in metrics:
+        c = metrics['crank_clearance_mm']
+        add('crank_clearance', c, req.crank_clearance_mm, 'mm', c > req.crank_clearance_mm,
+            f'clearance yA - L1 = {c:.2f} mm, not above {req.crank_clearance_mm} mm')
+    for where, depth in metrics.get('collision_mm', {}).items():
+        what = 'the conveyor plane at P' if where == 'conveyor' else "the crate's rim"
+        add(f'collision_{where}', depth, req.collision_mm, 'mm', depth <= req.collision_mm,
+            f'the suction cup passes {depth:.2f} mm below {what} (limit {req.collision_mm} mm)')
+    if req.limits is not None and 'servo_peaks' in metrics:
+        lim = {'velocity': (req.limits.max_velocity, 'rad/s'), 'acceleration': (req.limits.max_acceleration, 'rad/s^2'),
+               'jerk': (req.limits.max_jerk, 'rad/s^3')}
+        for what, peaks in metrics['servo_peaks'].items():
+            top, unit = lim[what]
+            for crank, v in zip(('theta1', 'theta5'), peaks, strict=True):
+                add(f'servo_{what}_{crank}', v, top, unit, v <= top * (1 + 1e-9),
+                    f'{crank} {what} {v:.3f} {unit} > servo limit {top:g} {unit}')
     for crank, st in metrics['crank_at_paper_timing'].items():
-        if req.vel_std is not None and st['vel_std'] > req.vel_std:
-            out.append(f"{crank} velocity std {st['vel_std']:.3f} rad/s > {req.vel_std}")
-        if req.acc_std is not None and st['acc_std'] > req.acc_std:
-            out.append(f"{crank} acceleration std {st['acc_std']:.3f} rad/s^2 > {req.acc_std}")
+        if req.vel_std is not None:
+            add(f'vel_std_{crank}', st['vel_std'], req.vel_std, 'rad/s', st['vel_std'] <= req.vel_std,
+                f"{crank} velocity std {st['vel_std']:.3f} rad/s > {req.vel_std}")
+        if req.acc_std is not None:
+            add(f'acc_std_{crank}', st['acc_std'], req.acc_std, 'rad/s^2', st['acc_std'] <= req.acc_std,
+                f"{crank} acceleration std {st['acc_std']:.3f} rad/s^2 > {req.acc_std}")
     return out
+
+
+def requirement_failures(metrics: dict[str, Any], req: Requirements) -> list[str]:
+    """Names of the requirements a verified mechanism misses, with their figures (empty: all met)."""
+    return [c['text'] for c in requirement_checks(metrics, req) if not c['met']]
 
 
 def _mechanism(s1: Stage1Choice, x2: np.ndarray, ev2: Any, j: int) -> Mechanism:
@@ -282,8 +498,12 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: pr
     stage-1 candidates spread along the front are screened with a short stage 2, and the one with
     the highest G-C index among those that admit a feasible stage 2 is taken.
     """
+    # The paper's smoothness figures are for a profile that never stops; with the stops that
+    # vertical grasp and release need they are reported, not required.
+    stops = profile_settings.stops
     req = requirements or Requirements(max_reversals=synth.max_reversals,
-                                       vel_std=synth.vel_std_limit)
+                                       vel_std=None if stops else synth.vel_std_limit,
+                                       acc_std=None if stops else prof.REF_ACC_STD)
     front1 = run_nsga2(Stage1Problem(path, synth), synth, 'stage1', progress)
     st1 = _stage(front1, 'stage1')
     ev1 = evaluate_stage1(path, front1.X, synth)
@@ -320,6 +540,7 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: pr
     s1 = Stage1Choice.from_eval(ev1, i1)
     fails = result['failures']
     metrics = dict(result['metrics'], requirements_met=not fails, requirement_failures=fails,
+                   requirement_checks=requirement_checks(result['metrics'], req),
                    selection=dict(stage1=i1, stage1_gra_c=first, stage1_screen=screen, stage1_tried=attempts,
                                   stage2=result['index'], stage2_gra_c=result['stage'].gra.best,
                                   stage2_tried=result['tried']))
@@ -406,6 +627,9 @@ def to_json(res: SynthesisResult) -> dict[str, Any]:
             place_m=res.path.place_m, place_n=res.path.place_n, boundary=res.path.boundary,
         ),
         metrics=res.metrics,
+        requirements=dict(met=bool(res.metrics.get('requirements_met', True)),
+                          unmet=list(res.metrics.get('requirement_failures', [])),
+                          checks=res.metrics.get('requirement_checks', [])),
         settings=dict(
             synthesis=asdict(res.synthesis) if res.synthesis else None,
             profile=asdict(res.profile_settings),

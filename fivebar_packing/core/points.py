@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from .geometry import CellBounds
 from .paths import shipped_config
 
 MIN_POINTS = 10
@@ -40,6 +41,7 @@ class DesiredPath:
     place_m: int
     place_n: int
     source: str = ''
+    cell: CellBounds | None = None  # the crate the path was made for, when the file says
 
     @property
     def n(self) -> int:
@@ -153,6 +155,18 @@ def build_path(xy_in: object, key_in: object, source: str, place: tuple[int, int
     return DesiredPath(xy=xy, key=key, boundary=boundary, place_m=m, place_n=nn, source=source)
 
 
+def _cell_bounds(doc: object, path: DesiredPath, src: str) -> CellBounds:
+    names = ('crate_x0_mm', 'crate_x1_mm', 'rim_y_mm')
+    if not isinstance(doc, dict) or not all(isinstance(doc.get(k), (int, float)) and not isinstance(doc.get(k), bool)
+                                            and math.isfinite(doc[k]) for k in names):
+        raise PointsError(f'{src}: "cell" must map {", ".join(names)} to numbers (mm)')
+    x0, x1, rim = (float(doc[k]) for k in names)
+    if not x0 < x1:
+        raise PointsError(f'{src}: cell crate_x0_mm {x0:g} must be left of crate_x1_mm {x1:g}')
+    return CellBounds(crate_x0=x0, crate_x1=x1, rim_y=rim, pick=(float(path.xy[0, 0]), float(path.xy[0, 1])),
+                      place_x=(float(path.xy[path.place_m, 0]), float(path.xy[path.place_n, 0])), source=src)
+
+
 def _load_yaml(path: Path) -> DesiredPath:
     src = str(path)
     try:
@@ -186,6 +200,9 @@ def _load_yaml(path: Path) -> DesiredPath:
             raise PointsError(f'{src}: "place_points" must map M and N to 1-based point numbers')
         place = (int(pp['M']) - 1, int(pp['N']) - 1)
     path_ = build_path(pts, key, src, place)
+    cell = doc.get('cell')
+    if cell is not None:
+        path_ = replace(path_, cell=_cell_bounds(cell, path_, src))
     sub = doc.get('subcycles')
     if sub is not None:
         want = [[1, path_.boundary + 1], [path_.boundary + 2, path_.n]]

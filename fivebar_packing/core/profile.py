@@ -22,6 +22,7 @@ from itertools import pairwise
 import numpy as np
 from scipy.optimize import minimize
 
+from .kinematics import count_reversals
 from .points import DesiredPath
 
 # Reference scales of the smoothness objective (paper Tables 9 and 10, GRA-C, 12 s double cycle).
@@ -246,10 +247,124 @@ class Samples:
     alpha: np.ndarray  # (2, N) rad/s^2
 
 
-def sample_profile(knots: Knots, tl: Timeline, y: np.ndarray, winds: tuple[float, float], n: int) -> Samples:
+def sample_profile(knots: Knots, tl: Timeline, y: np.ndarray, winds: tuple[float, float], n: int,
+                   shape_preserving: bool = True, locked: np.ndarray | None = None) -> Samples:
     t = np.arange(n) * (tl.cycle_s / n)
-    th, om, al = fit_splines(knots, tl, y, np.asarray(winds)).evaluate(t)
+    spl = fit_splines(knots, tl, y, np.asarray(winds))
+    if shape_preserving:
+        spl = preserve_shape(spl, knots.stop_knots, locked)
+    th, om, al = spl.evaluate(t)
     return Samples(t=t, theta=th, omega=om, alpha=al)
+
+
+def _bad_steps(delta: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Steps whose cubic changes direction where the knot values do not, (C, K) bool.
+
+    a, b: start and end velocity of each step times its duration (angle units, like delta).
+    The rules are those of direction_masks: the sign is prescribed at a step's start unless the
+    crank turns at its start knot, at its end likewise, and inside unless it turns at either.
+    """
+    s, mask = direction_masks(delta)
+    # d theta / du = a + p u + q u^2 on u in [0, 1] for the cubic Hermite piece.
+    p = 6 * delta - 4 * a - 2 * b
+    q = 3 * (a + b) - 6 * delta
+    with np.errstate(divide='ignore', invalid='ignore'):
+        u_ext = np.clip(np.where(q != 0, -p / (2 * q), 0.0), 0.0, 1.0)
+    ext = a + p * u_ext + q * u_ext**2
+    v = np.stack([a, b, ext], axis=-1) * s[..., None]
+    wrong = (mask & (v < 0)).any(axis=-1)
+    return wrong | ((s == 0) & ((a != 0) | (b != 0)))
+
+
+def monotone_velocity(delta: np.ndarray, h: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Knot velocities limited as in Fritsch and Carlson's monotone interpolation.
+
+    Zero at a knot where the crank turns (or stands still on a neighbouring step), otherwise the
+    sign of the steps on both sides and at most three times the slower of their mean speeds.
+    """
+    sec = delta / h
+    prev = np.roll(sec, 1, axis=-1)
+    turn = np.sign(sec) != np.sign(prev)
+    lim = 3 * np.minimum(np.abs(sec), np.abs(prev))
+    same = np.sign(w) == np.sign(sec)
+    return np.where(turn, 0.0, np.sign(sec) * np.minimum(np.abs(w) * same, lim))
+
+
+def straight_velocity(delta: np.ndarray, h: np.ndarray, w: np.ndarray, stops: np.ndarray) -> tuple[np.ndarray,
+                                                                                                       np.ndarray]:
+    """Knot velocities that make the pieces next to each stop knot straight in joint space.
+
+    With the cranks at rest at a stop and the far knot's velocity lambda * delta / h (lambda in
+    0..3, fitted to the spline's), the piece is theta_stop + delta * s(u) with s monotone: both
+    cranks move in step and the suction cup leaves P (or arrives at P, M, N) along the forward
+    image of that line, close to the chord to the next point, instead of sweeping below it as a
+    cubic per crank may. Returns the velocities and the mask of knots so set.
+    """
+    C, K = delta.shape
+    w = w.copy()
+    set_ = np.zeros((C, K), dtype=bool)
+    stop = set(int(k) for k in stops)
+    for k in sorted(stop):
+        for step, far in ((k, (k + 1) % K), ((k - 1) % K, (k - 1) % K)):
+            if far in stop:
+                continue
+            dk = delta[:, step]
+            nn = float(dk @ dk)
+            if nn == 0.0:
+                continue
+            lam = float(np.clip(h[step] * float(w[:, far] @ dk) / nn, 0.0, 3.0))
+            w[:, far] = lam * dk / h[step]
+            set_[:, far] = True
+    return w, set_
+
+
+def preserve_shape(spl: CrankSplines, stops: np.ndarray | None = None,
+                   locked: np.ndarray | None = None) -> CrankSplines:
+    """The splines with shape-preserving pieces where they would add reversals between knots.
+
+    locked (C, K), NaN where free: knot velocities that must stay (the ends of pieces that the
+    caller replaces). Otherwise the pieces next to stop knots are first made straight in joint
+    space (straight_velocity). Then the knot velocities at both ends of every piece that turns
+    where its knot values do not are replaced by their monotone limits (monotone_velocity), again
+    until no piece offends; a piece whose two knots carry such velocities never does, so this
+    ends within K rounds. Other pieces keep the C2 spline's; the edited ones are C1 (the
+    acceleration jumps at their knots). The dense motion then reverses only where the knot
+    values do.
+    """
+    h = spl.timeline.h
+    delta = spl.delta
+    d = delta / h
+    w = d - h * (2 * spl.m0 + spl.m1) / 6  # velocity at each knot (start of its step); the spline is C1
+    limited = monotone_velocity(delta, h, w)
+    fixed = np.zeros(delta.shape, dtype=bool)
+    keep = np.zeros(delta.shape, dtype=bool)
+    if locked is not None:
+        keep = np.isfinite(locked)
+        w = np.where(keep, locked, w)
+        fixed = keep.copy()
+    elif stops is not None and stops.size:
+        w, fixed = straight_velocity(delta, h, w, stops)
+    changed = fixed.copy()
+    mono = keep.copy()  # knots that carry their monotone limit, or may not change
+    for _ in range(2 * h.size + 2):
+        bad = _bad_steps(delta, w * h, np.roll(w, -1, axis=-1) * h)
+        if not bad.any():
+            break
+        ends = bad | np.roll(bad, 1, axis=-1)  # the start knot and the end knot of each bad step
+        # Knots not yet edited first; when a bad piece has none left, its straight knots too.
+        todo = ends & ~fixed if (ends & ~fixed).any() else ends & ~mono
+        if not todo.any():
+            break
+        w = np.where(todo, limited, w)
+        fixed |= todo
+        mono |= todo
+        changed |= todo
+    if not changed.any():
+        return spl
+    w1 = np.roll(w, -1, axis=-1)
+    m0 = 2 * (3 * d - 2 * w - w1) / h
+    m1 = 2 * (2 * w1 + w - 3 * d) / h
+    return CrankSplines(timeline=spl.timeline, y=spl.y, delta=delta, m0=m0, m1=m1)
 
 
 def initial_durations(y: np.ndarray, winds: tuple[float, float], motion_s: float) -> np.ndarray:
@@ -372,6 +487,16 @@ def relax_knots(knots: Knots, tl: Timeline, y0: np.ndarray, winds: tuple[float, 
         e = point_error(y[0][knots.knot_of_point], y[1][knots.knot_of_point])
         return float(np.sqrt((e**2).sum(axis=1).mean()))
 
+    def reversals(y: np.ndarray) -> np.ndarray:
+        closed = np.concatenate([y, y[:, :1] + np.asarray(winds)[:, None]], axis=1)
+        return count_reversals(closed)
+
+    base_rev = reversals(y0)
+
+    def acceptable(y: np.ndarray, r: float) -> bool:
+        # Relaxing must not make a crank turn where the exact angles do not.
+        return r <= rmse_target and bool((reversals(y) <= base_rev).all())
+
     base = rmse_of(y0)
     if nf == 0 or rmse_target <= base:
         return RelaxedFit(y=y0, rmse_mm=base, weight=float('inf'))
@@ -423,14 +548,14 @@ def relax_knots(knots: Knots, tl: Timeline, y0: np.ndarray, winds: tuple[float, 
     lo, hi = -4.0, 8.0  # log10 mu
     best = (y0, base, float('inf'))
     y_hi = solve(10**hi)
-    if rmse_of(y_hi) > rmse_target:
+    if not acceptable(y_hi, rmse_of(y_hi)):
         return RelaxedFit(y=y0, rmse_mm=base, weight=float('inf'))
     best = (y_hi, rmse_of(y_hi), 10**hi)
     for _ in range(30):
         mid = 0.5 * (lo + hi)
         y = solve(10**mid)
         r = rmse_of(y)
-        if r <= rmse_target:
+        if acceptable(y, r):
             hi = mid
             best = (y, r, 10**mid)
         else:

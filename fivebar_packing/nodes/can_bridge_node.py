@@ -4,6 +4,9 @@ Topics and services (relative; /fivebar by default):
   joint_trajectory      in   trajectory_msgs/JointTrajectory from trajectory_node. Best effort,
                              keep last 5: the newest setpoint is all that matters, and a
                              best-effort subscriber never asks the publisher to resend old ones.
+                             No executor callback per message: the feedback thread takes the
+                             newest one as often as the look-ahead needs (a quarter of it, at
+                             most every 8 ms), and follows one publisher only.
   joint_states          out  sensor_msgs/JointState from the TPDOs (rad, rad/s) at
                              joint_states_rate_hz. Reliable, keep last 10.
   can_bridge/state      out  std_msgs/String JSON {state, reason, position}. Transient local,
@@ -16,14 +19,16 @@ Topics and services (relative; /fivebar by default):
   sim/crank_ab/fault,
   sim/crank_fe/fault    srv  std_srvs/SetBool (simulate only): raise or clear a drive fault.
 
-The cyclic CAN loop (canbus/bridge.py) runs in a child process with the simulated drives, on its
-own deadline clock, so that this process's executor never shares its GIL (canbus/process.py has
-the measurement). This node only feeds it checked setpoint windows and reports what it sees.
+The cyclic CAN loop is the native motor core (canbus/bridge.py, fivebar_packing/native/) on a
+thread of its own in this process that never takes the GIL; this node feeds it setpoint windows
+and reports what it sees. Should this process die, the drives stop on their own: they consume
+the core's heartbeat (0x1016) and quick-stop when it ends (0x6007).
 """
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -31,8 +36,8 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time as RosTime
@@ -41,18 +46,19 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from ..canbus.bridge import BridgeConfig, BringUpError
-from ..canbus.process import BridgeProcess, SimSpec
+from ..canbus.bridge import BridgeConfig, BridgeState, BringUpError, CanBridge, SimSpec
 from ..core.drive import JointCalibration, JointLimits, SetpointError
 from ..core.motion import JOINTS
 from ..core.paths import shipped_config
 from ..ros import params as prm
 from ..ros.convert import diagnostic_status, joint_state_msg, peek_stamp, raw_to_window
-from ..ros.spin import run_node
+from ..realtime import realtime_priority
+from ..ros.spin import PolledCallbackGroup, run_node
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 SHIPPED_EDS = 'hybrid_servo.eds'
+FEEDBACK_PRIORITY = 15  # SCHED_FIFO of the feedback thread where permitted, below the core's loop
 AXES = ('crank_ab', 'crank_fe')  # parameter prefixes of the two drives
 
 
@@ -109,33 +115,31 @@ class CanBridgeNode(Node):
         self.joint_pub = self.create_publisher(JointState, 'joint_states', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._fault = ''
-        self.refused = 0  # refused here (message checks); the loop counts its own (jumps, order)
+        self.refused = 0  # refused here (message checks, second publishers); the core counts its own
         self.last_refusal = ''
         self.simulate = bool(self.get_parameter('simulate').value)
         sim = SimSpec(lag_s=self.get_parameter('sim_lag_s').value) if self.simulate else None
-        rate = self.get_parameter('joint_states_rate_hz').value
-        # The child brings the drives up on its own; state changes come back through _on_bridge_state.
-        # joint_states go out from the reader thread as each status arrives (at joint_states_rate_hz
-        # on the child's deadline clock), not from an executor timer that jitters under load.
+        self._feedback_period = 1.0 / self.get_parameter('joint_states_rate_hz').value
         self._last_feedback_time = 0.0
-        self._forwarded_stamp = 0.0
-        self._forward_interval = 0.0
-        self.stream_count = 0  # setpoint messages received (diagnostics: the stream rate)
+        self.stream_count = 0  # setpoint messages taken (diagnostics: the stream rate)
         self._stream_mark = (time.monotonic(), 0)
-        self.bridge = BridgeProcess(self.cfg, sim, status_period=1.0 / rate, on_state=self._on_bridge_state,
-                                    on_status=self._publish_joint_states)
-        sim_names = {j.name: a for a, j in zip(AXES, self.cfg.joints, strict=True)}
-
-        stream = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(JointTrajectory, 'joint_trajectory', self._on_setpoints, SETPOINT_QOS,
-                                 callback_group=stream, raw=True)
-        services = ReentrantCallbackGroup()
+        self._take_interval = 0.008
+        self._follow = _PublisherFilter()
+        self.bridge = CanBridge(self.cfg, sim, on_state=self._on_bridge_state)
+        # The feedback thread polls the core, publishes joint_states and takes the setpoints; the
+        # executor never runs a callback per setpoint message (PolledCallbackGroup).
+        self._setpoints = self.create_subscription(JointTrajectory, 'joint_trajectory', lambda _: None, SETPOINT_QOS,
+                                                   callback_group=PolledCallbackGroup(), raw=True)
+        services = MutuallyExclusiveCallbackGroup()  # recover waits for the core: not beside the reports
         self.create_service(Trigger, 'can_bridge/recover', self._recover, callback_group=services)
         if self.simulate:
-            for name, axis in sim_names.items():
-                self.create_service(SetBool, f'sim/{axis}/fault', self._sim_fault(name), callback_group=services)
+            for axis, j in zip(AXES, self.cfg.joints, strict=True):
+                self.create_service(SetBool, f'sim/{axis}/fault', self._sim_fault(j.name), callback_group=services)
         reports = MutuallyExclusiveCallbackGroup()
         self.create_timer(1.0, self._publish_diagnostics, callback_group=reports)
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name='can_bridge_feedback', daemon=True)
+        self._thread.start()
 
     # -- parameters ---------------------------------------------------------------------------
     def _config(self, changes: dict[str, Any]) -> BridgeConfig:
@@ -182,46 +186,80 @@ class CanBridgeNode(Node):
         live = {f: getattr(new, f) for f in ('watchdog_s', 'following_error_limit', 'heartbeat_timeout_s',
                                              'feedback_timeout_s', 'rearm_tolerance', 'starve_grace_s', 'limits')}
         self.cfg = replace(self.cfg, **live)
-        self.bridge.update_config(self.cfg)  # one attribute swap in the loop: old or new, never half
+        self.bridge.update_config(self.cfg)  # the core takes it whole at its next period
 
     # -- state ---------------------------------------------------------------------------------
-    def _on_bridge_state(self, state: str, reason: str, position: list[float]) -> None:
-        if state == 'fault':
+    def _on_bridge_state(self, state: BridgeState, reason: str) -> None:
+        if state == BridgeState.FAULT:
             self._fault = reason
             self.get_logger().error(f'FAULT: {reason}' + ('; call can_bridge/recover' if 'bring-up' in reason else ''))
         else:
-            if state == 'ready':
+            if state == BridgeState.READY:
                 self._fault = ''
             self.get_logger().info(f'{state}: {reason}')
-        self._publish_state(state, reason, position)
-
-    def _publish_state(self, state: str, reason: str, position: list[float]) -> None:
-        doc = {'state': state, 'reason': reason, 'position': position, 'joint_names': list(self.cfg.names)}
+        if state != BridgeState.FOLLOWING:
+            self._follow.disarm()
+        doc = {'state': state.value, 'reason': reason, 'position': self.bridge.positions(),
+               'joint_names': list(self.cfg.names)}
         try:
             self.state_pub.publish(String(data=json.dumps(doc)))
-        except Exception:
+        except Exception:  # the context went down (Ctrl-C)
             pass
 
-    # -- inputs -------------------------------------------------------------------------------
-    def _on_setpoints(self, raw: bytes) -> None:
-        """Serialized setpoints (raw subscription): unpacking costs ~0.3 ms a message, so only the
-        windows that will cross to the loop are unpacked and checked, one each quarter of the
-        look-ahead (at most 8 ms apart); the others are covered by the window in force and never
-        reach the bus."""
-        self.stream_count += 1
-        stamp = peek_stamp(raw)
-        if stamp is not None and 0.0 <= stamp - self._forwarded_stamp < self._forward_interval - 1e-6:
+    # -- the feedback thread -----------------------------------------------------------------------
+    def _run(self) -> None:
+        realtime_priority(FEEDBACK_PRIORITY)
+        try:
+            self.bridge.open()
+        except BringUpError as exc:
+            text = str(exc)
+            self._on_bridge_state(BridgeState.FAULT, text if text.startswith('bring-up failed') else
+                                  f'bring-up failed: {text}')
+        next_feedback = next_take = time.monotonic()
+        while self._running:
+            now = time.monotonic()
+            if now >= next_take:
+                self._take_setpoints()
+                next_take = now + self._take_interval
+            if now >= next_feedback:
+                self._publish_joint_states(self.bridge.poll())
+                next_feedback += self._feedback_period
+                if next_feedback < now:
+                    next_feedback = now + self._feedback_period
+            time.sleep(max(0.0, min(next_take, next_feedback) - time.monotonic()))
+
+    def _take_setpoints(self) -> None:
+        """Every setpoint message waiting; the newest of the publisher followed goes to the core."""
+        newest: bytes | None = None
+        newest_tag = 0
+        while (taken := self._setpoints.handle.take_message(JointTrajectory, True)) is not None:
+            raw, info = taken
+            self.stream_count += 1
+            tag = self._follow.accept(info)
+            if tag:
+                newest, newest_tag = raw, tag
+        if self._follow.ignored:
+            self._refuse(self._follow.why)
+            self._follow.ignored = 0
+        if newest is None:
             return
         try:
-            window = raw_to_window(raw, self.cfg.names, self.cfg.limits)
-            self._forwarded_stamp = window.stamp
-            self._forward_interval = min(0.008, (window.end - window.stamp) / 4)
-            self.bridge.submit(window)
+            window = raw_to_window(newest, self.cfg.names, self.cfg.limits)
         except SetpointError as exc:
+            self._refuse(str(exc))
+            return
+        self._take_interval = min(0.008, max(self.cfg.period, (window.end - window.stamp) / 4))
+        why = self.bridge.submit(window, newest_tag)
+        if why:
+            self._refuse(why, counted=True)
+        if self.bridge.state == BridgeState.FOLLOWING:
+            self._follow.armed(self.bridge.poll()['following_tag'])
+
+    def _refuse(self, why: str, counted: bool = False) -> None:
+        if not counted:  # the core counts what it refuses itself
             self.refused += 1
-            self.last_refusal = str(exc)
-            self.get_logger().warning(f'setpoint refused, not sent: {exc} ({self.refused} so far)',
-                                      throttle_duration_sec=1.0)  # at the motor rate: once a second
+        self.last_refusal = why
+        self.get_logger().warning(f'setpoint refused, not sent: {why}', throttle_duration_sec=1.0)
 
     def _recover(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         try:
@@ -242,9 +280,9 @@ class CanBridgeNode(Node):
         return handler
 
     # -- reports ------------------------------------------------------------------------------
-    def _publish_joint_states(self, status: dict[str, Any]) -> None:
-        axes = status.get('axes', [])
-        if not axes or not all(a['has_feedback'] for a in axes):
+    def _publish_joint_states(self, snap: dict[str, Any]) -> None:
+        axes = snap['axes']
+        if not all(a['has_feedback'] for a in axes):
             return
         # Stamped with the time the drives reported the positions, not the time of publishing.
         t = min(a['feedback_time'] for a in axes)
@@ -255,36 +293,37 @@ class CanBridgeNode(Node):
         try:
             self.joint_pub.publish(joint_state_msg(stamp, self.cfg.names, [a['position'] for a in axes],
                                                    [a['velocity'] for a in axes]))
-        except Exception:
+        except Exception:  # the context went down (Ctrl-C)
             pass
 
     def _publish_diagnostics(self) -> None:
-        st = dict(self.bridge.status)
-        state = st.get('state', self.bridge.state)
+        st = self.bridge.snapshot(timing=True)
+        state = st['state']
         fqn = self.get_fully_qualified_name()
-        if not self.bridge.alive:
-            level, message = 'ERROR', 'the CAN loop process has exited'
-        elif state == 'fault' or self._fault:
-            level, message = 'ERROR', self._fault or st.get('reason', '')
+        if state == 'fault' or self._fault:
+            level, message = 'ERROR', self._fault or st['reason']
         else:
-            level, message = ('WARN' if state == 'init' else 'OK'), f"{state}: {st.get('reason', '')}"
-        keys = ('frames', 'error_frames', 'syncs', 'late_syncs', 'missed_syncs', 'starved_periods', 'realtime')
+            level, message = ('WARN' if state == 'init' else 'OK'), f"{state}: {st['reason']}"
+        keys = ('frames', 'error_frames', 'syncs', 'late_syncs', 'missed_syncs', 'starved_periods', 'realtime',
+                'bad_frames', 'unknown_frames', 'log_dropped')
         values: dict[str, Any] = {'state': state, 'interface': self.cfg.interface, 'channel': self.cfg.channel,
-                                  'bitrate': self.cfg.bitrate, 'bus_load': f"{st.get('bus_load', 0.0):.4f}",
-                                  'sync_p99_late_ms': f"{st.get('sync_p99_late_ms', 0.0):.3f}",
-                                  'setpoint_age_p50_ms': f"{st.get('setpoint_age_p50_ms', 0.0):.3f}",
-                                  'setpoint_age_p99_ms': f"{st.get('setpoint_age_p99_ms', 0.0):.3f}"}
-        values.update({k: st.get(k, 0) for k in keys})
+                                  'bitrate': self.cfg.bitrate, 'bus_load': f"{st['bus_load']:.4f}",
+                                  'sync_p99_late_ms': f"{st['sync_p99_late_ms']:.3f}",
+                                  'setpoint_age_p50_ms': f"{st['setpoint_age_p50_ms']:.3f}",
+                                  'setpoint_age_p99_ms': f"{st['setpoint_age_p99_ms']:.3f}"}
+        values.update({k: st[k] for k in keys})
+        values['last_bad_frame'] = st['last_bad_frame'] or 'none'
         t_mark, n_mark = self._stream_mark
         now = time.monotonic()
         self._stream_mark = (now, self.stream_count)
         values['stream_rate_hz'] = f'{(self.stream_count - n_mark) / max(now - t_mark, 1e-6):.1f}'
-        values.update({'refused_setpoints': self.refused + st.get('refused', 0),
-                       'last_refusal': st.get('last_refusal') or self.last_refusal,
-                       'waiting': st.get('waiting', '') if state == 'ready' else ''})
+        values.update({'refused_setpoints': self.refused + st['refused'],
+                       'last_refusal': self.last_refusal or st['last_refusal'],
+                       'waiting': st['waiting'] if state == 'ready' else '',
+                       'setpoint_publishers': self._setpoint_publishers()})
         statuses = [diagnostic_status(f'{fqn}: CAN bus', level, message, values,
                                       hardware_id=f'{self.cfg.interface}:{self.cfg.channel}')]
-        for a in st.get('axes', []):
+        for a in st['axes']:
             drive_level = 'ERROR' if a['statusword'] & 0x08 or state == 'fault' else level
             statuses.append(diagnostic_status(f"{fqn}: {a['name']} drive", drive_level, a['cia402_state'], {
                 'node_id': a['node_id'], 'cia402_state': a['cia402_state'], 'statusword': f"0x{a['statusword']:04X}",
@@ -296,14 +335,76 @@ class CanBridgeNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
 
+    def _setpoint_publishers(self) -> str:
+        """Who publishes setpoints, by node; more than one is named as a warning."""
+        infos = self.get_publishers_info_by_topic(self._setpoints.topic_name)
+        names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
+        return ', '.join(names) if len(names) <= 1 else f'{len(names)} publishers ({", ".join(names)}): ' \
+            f'following {self._follow.describe()}'
+
     def destroy_node(self) -> None:
+        self._running = False
+        if self._thread.is_alive():
+            self._thread.join(5.0)
         self.bridge.on_state = None  # the context may be down already (Ctrl-C): no more logging
         self.bridge.close()
         super().destroy_node()
 
 
+class _PublisherFilter:
+    """Which setpoint messages come from the publisher the bridge follows.
+
+    rclpy's message info carries no publisher id, but each publisher numbers its messages
+    (publication_sequence_number, +1 a message) and stamps them (source_timestamp). Once the core
+    follows a window, its publisher is the series that window came from; a message of another
+    series (a second trajectory_node by mistake, any other process) is ignored, never submitted.
+    While nothing is followed, every series may offer windows (the core arms on the one that
+    starts at the cranks' position).
+    """
+
+    MAX_GAP = 64  # messages of the followed series that may be lost between two takes
+
+    def __init__(self) -> None:
+        self._series: dict[int, tuple[int, int]] = {}  # tag -> (last sequence number, last source time)
+        self._next_tag = 1
+        self._followed = 0
+        self.ignored = 0
+        self.why = ''
+
+    def _series_of(self, seq: int, src: int) -> int:
+        for tag, (last, t) in self._series.items():
+            if 0 < seq - last <= self.MAX_GAP and src >= t:
+                return tag
+        tag, self._next_tag = self._next_tag, self._next_tag + 1
+        return tag
+
+    def accept(self, info: dict[str, Any]) -> int:
+        """The message's series tag when it may be submitted, else 0 (counted in `ignored`)."""
+        seq, src = int(info.get('publication_sequence_number') or 0), int(info.get('source_timestamp') or 0)
+        tag = self._series_of(seq, src)
+        self._series[tag] = (seq, src)
+        if len(self._series) > 8:  # series long gone
+            for old in sorted(self._series)[:-8]:
+                self._series.pop(old, None)
+        if self._followed and tag != self._followed:
+            self.ignored += 1
+            self.why = f'a second setpoint publisher (series {tag}) while following series {self._followed}: ignored'
+            return 0
+        return tag
+
+    def armed(self, tag: int) -> None:
+        self._followed = tag
+
+    def disarm(self) -> None:
+        self._followed = 0
+
+    def describe(self) -> str:
+        return f'series {self._followed}' if self._followed else 'none yet'
+
+
 def main(args: list[str] | None = None) -> None:
-    run_node('can_bridge_node', CanBridgeNode, SingleThreadedExecutor, args)
+    # Two threads: a recover (which waits for the core's walk) never holds up the reports.
+    run_node('can_bridge_node', CanBridgeNode, lambda: MultiThreadedExecutor(num_threads=2), args)
 
 
 if __name__ == '__main__':

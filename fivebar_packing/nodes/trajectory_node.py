@@ -51,7 +51,6 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.time import Time as RosTime
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from std_srvs.srv import Trigger
@@ -64,7 +63,7 @@ from ..core.motion import JOINTS, LimitError, ServoLimits
 from ..core.scene import Scene, doc_path, make_scene
 from ..realtime import realtime_priority
 from ..ros import params as prm
-from ..ros.convert import MessageError, raw_to_profile, scene_markers, scene_static_markers, setpoints_to_msg
+from ..ros.convert import MessageError, SetpointsCdr, raw_to_profile, scene_markers, scene_static_markers
 from ..ros.spin import run_node
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -86,6 +85,10 @@ STREAM_PRIORITY = 10
 # Cycling this long while the bridge still reports `ready`: it has not taken the stream up.
 BRIDGE_TAKE_UP_S = 1.0
 MAX_START_HOLD_S = 3.0
+# The stream computes this much ahead at once (numpy, serialised from a template): one message a
+# period then costs the thread a publish of ready bytes. A new plan (start, stop, a fault, the
+# crate full) or parameters recompute it from the period at hand.
+BATCH_S = 0.04
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,24 @@ class TrajectoryParams:
     @property
     def limits(self) -> ServoLimits:
         return ServoLimits(self.max_velocity, self.max_acceleration, self.max_jerk)
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """Serialized setpoint messages for periods n0, n0 + 1, ... of one stream clock (base),
+    computed ahead under one plan of the sequencer and one set of parameters."""
+
+    base: float
+    n0: int
+    raw: np.ndarray  # (periods, message size) uint8 CDR
+    revision: int  # the sequencer's plan they were computed under
+    params: TrajectoryParams
+
+    def index(self, base: float, n: int, revision: int, params: TrajectoryParams) -> int:
+        """Row of the message for period n, -1 if this batch does not hold it."""
+        i = n - self.n0
+        ok = base == self.base and revision == self.revision and params is self.params and 0 <= i < len(self.raw)
+        return i if ok else -1
 
 
 class TrajectoryNode(Node):
@@ -140,6 +161,7 @@ class TrajectoryNode(Node):
         self._static_sent_at = 0.0
         self._mechanism_doc: dict[str, Any] | None = None
         self._profile_pos: np.ndarray | None = None
+        self._encoder: SetpointsCdr | None = None  # the stream thread's
         # One clock for setpoints and stamps: the monotonic deadline clock, mapped once to ROS
         # time, so header.stamp is exactly the time the setpoint was computed for.
         self._t0 = time.monotonic()
@@ -382,34 +404,35 @@ class TrajectoryNode(Node):
         self.get_logger().warning('the CAN bridge has not taken up the stream; restarting from the fed-back position '
                                   f'with a {self._take_up_hold:.1f} s hold')
 
-    # -- the stream ---------------------------------------------------------------------------
+    # -- the stream -----------------------------------------------------------------------------
     def _stream(self) -> None:
         if not realtime_priority(STREAM_PRIORITY):
             self.get_logger().info('setpoint stream on ordinary scheduling (SCHED_FIFO needs CAP_SYS_NICE)')
         period = 1.0 / self.params.motor_rate_hz
-        next_t = time.monotonic()
+        batch: _Batch | None = None
+        # t = base + n * period: the float the batch computes for period n
+        base, n = time.monotonic() - self._t0, 0
         while self._running and rclpy.ok(context=self.context):
-            next_t += period
-            delay = next_t - time.monotonic()
+            n += 1
+            t = base + n * period
+            delay = t - (time.monotonic() - self._t0)
             if delay > 0:
                 time.sleep(delay)
             elif delay < -5 * period:
-                next_t = time.monotonic()  # fell far behind: resynchronise rather than burst
-            self._tick(next_t - self._t0, period)
+                base, n = time.monotonic() - self._t0, 0  # fell far behind: resynchronise rather than burst
+                t = base
+            batch = self._tick(t, period, batch, base, n)
 
-    def _tick(self, t: float, period: float) -> None:
-        """Publish the setpoint for time t (s on the deadline clock) and its look-ahead."""
-        stamp = RosTime(nanoseconds=self._ros_t0_ns + round(t * 1e9)).to_msg()
-        # Look-ahead points every `lookahead_stride` periods: the bridge interpolates between them
-        # (cubic Hermite on position and velocity), and a message of 11 points instead of 51
-        # costs the stream thread a fifth of the time to build and serialize.
-        step = period * self.params.lookahead_stride
-        n_ahead = round(self.params.lookahead_s / step)
+    def _tick(self, t: float, period: float, batch: _Batch | None, base: float, n: int) -> _Batch:
+        """Publish the setpoint for time t (s on the deadline clock) and its look-ahead, from the
+        batch computed ahead while it holds (same plan, same parameters, t in it); returns it."""
         with self._lock:
             events = self.seq.advance(t)
-            pos, vel, acc = self.seq.setpoints(t + step * np.arange(n_ahead + 1))
+            i = -1 if batch is None else batch.index(base, n, self.seq.revision, self.params)
+            if i < 0 or batch is None:
+                batch, i = self._compute_batch(period, base, n), 0
         try:
-            self.traj_pub.publish(setpoints_to_msg(stamp, pos, vel, acc, step, self.params.joint_names))
+            self.traj_pub.publish(batch.raw[i].tobytes())
             for ev in events:
                 self._carrying = ev.startswith('pick')
                 self.event_pub.publish(String(data=ev))
@@ -418,6 +441,25 @@ class TrajectoryNode(Node):
             if self._running:
                 self.get_logger().error(f'setpoint stream: {exc}')
             self._running = False
+        return batch
+
+    def _compute_batch(self, period: float, base: float, n: int) -> _Batch:
+        """The messages of the BATCH_S from period n on, in one vectorised pass (lock held)."""
+        prm_ = self.params
+        # Look-ahead points every `lookahead_stride` periods: the bridge interpolates between them
+        # (cubic Hermite on position and velocity); 11 points instead of 51 keep messages small.
+        step = period * prm_.lookahead_stride
+        n_points = round(prm_.lookahead_s / step) + 1
+        k = max(1, round(BATCH_S / period))
+        ts = base + period * np.arange(n, n + k)
+        pos, vel, acc = self.seq.setpoints((ts[:, None] + step * np.arange(n_points)).ravel())
+        key = (n_points, step, prm_.joint_names, 2)
+        if self._encoder is None or self._encoder.key != key:
+            self._encoder = SetpointsCdr(n_points, step, prm_.joint_names)
+        stamps = self._ros_t0_ns + np.round(ts * 1e9).astype(np.int64)
+        shape = (k, n_points, 2)
+        raw = self._encoder.encode(stamps, pos.reshape(shape), vel.reshape(shape), acc.reshape(shape))
+        return _Batch(base, n, raw, self.seq.revision, prm_)
 
     def destroy_node(self) -> None:
         self._running = False

@@ -7,6 +7,7 @@ import sys
 from collections.abc import Callable
 
 import rclpy
+from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 
@@ -67,3 +68,17 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+class PolledCallbackGroup(CallbackGroup):
+    """Entities the executor neither waits on nor runs: a thread of the node takes their messages
+    itself (`subscription.handle.take_message`), as often as it needs rather than once a message."""
+
+    def can_execute(self, entity: object) -> bool:
+        return False
+
+    def beginning_execution(self, entity: object) -> bool:
+        return False
+
+    def ending_execution(self, entity: object) -> None:
+        pass

@@ -1,0 +1,763 @@
+// Simulated CiA 402 CSP drives (see sim.hpp). A port of fivebar_packing/canbus/sim_drive.py and
+// the state machine of fivebar_packing/core/cia402.py, as frame-in/frame-out functions.
+#include "sim.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <initializer_list>
+#include <utility>
+
+namespace fivebar {
+namespace {
+
+constexpr int64_t kInt32Span = int64_t{1} << 32;
+constexpr uint16_t EMCY_GENERIC = 0x1000;
+constexpr uint16_t EMCY_FOLLOWING_ERROR = 0x8611;
+constexpr uint16_t EMCY_HEARTBEAT = 0x8130;
+constexpr uint8_t NMT_START = 0x01, NMT_STOP = 0x02, NMT_PREOP = 0x80, NMT_RESET_NODE = 0x81,
+                  NMT_RESET_COMM = 0x82;
+constexpr int MODE_CSP = 8;
+constexpr uint16_t SW_REMOTE = 0x0200, SW_VOLTAGE_ENABLED = 0x0010, SW_FOLLOWING_ERROR = 0x2000;
+
+constexpr uint32_t SDO_NO_OBJECT = 0x06020000, SDO_NO_SUBINDEX = 0x06090011, SDO_READ_ONLY = 0x06010002,
+                   SDO_WRITE_ONLY = 0x06010001, SDO_LENGTH = 0x06070010, SDO_BAD_COMMAND = 0x05040001;
+
+// Python's ((c + 2**31) % 2**32) - 2**31.
+int64_t wrap32(int64_t c) {
+  const uint32_t u = static_cast<uint32_t>(static_cast<uint64_t>(c));
+  return u >= 0x80000000u ? static_cast<int64_t>(u) - kInt32Span : static_cast<int64_t>(u);
+}
+
+// Python's round() of a float: nearest, ties to even (the default rounding mode); clamped.
+int64_t round_i(double x) {
+  if (!std::isfinite(x)) return 0;
+  constexpr double lim = 9.0e18;
+  x = std::min(std::max(x, -lim), lim);
+  return static_cast<int64_t>(std::nearbyint(x));
+}
+
+// A raw value normalised to an object's size and signedness (what a decode of its bytes gives).
+int64_t normalise(uint64_t raw, int size, bool is_signed) {
+  if (size >= 8) return static_cast<int64_t>(raw);
+  const int bits = 8 * size;
+  const uint64_t mask = (uint64_t{1} << bits) - 1;
+  raw &= mask;
+  if (is_signed && (raw >> (bits - 1)) & 1) return static_cast<int64_t>(raw) - static_cast<int64_t>(mask) - 1;
+  return static_cast<int64_t>(raw);
+}
+
+uint64_t decode_le(const uint8_t* p, int n) {
+  uint64_t v = 0;
+  for (int i = n - 1; i >= 0; --i) v = (v << 8) | p[i];
+  return v;
+}
+
+void encode_le(uint8_t* p, int n, int64_t value) {
+  uint64_t v = static_cast<uint64_t>(value);
+  for (int i = 0; i < n; ++i) {
+    p[i] = static_cast<uint8_t>(v & 0xFF);
+    v >>= 8;
+  }
+}
+
+Frame make_frame(uint32_t id, int64_t t_ns, std::initializer_list<uint8_t> data) {
+  Frame f;
+  f.id = id;
+  f.t_ns = t_ns;
+  f.len = static_cast<uint8_t>(std::min<size_t>(data.size(), 8));
+  size_t i = 0;
+  for (uint8_t b : data) {
+    if (i >= 8) break;
+    f.data[i++] = b;
+  }
+  return f;
+}
+
+// ---- CiA 402 state machine (core/cia402.py StateMachine, exactly) -----------------------------
+enum class St : uint8_t { NOT_READY, SWITCH_ON_DISABLED, READY, SWITCHED_ON, OP_ENABLED, QUICK_STOP, FAULT_REACTION, FAULT };
+
+struct StateMachine {
+  St state = St::NOT_READY;
+  bool fault_active = false;
+  uint16_t last_cw = 0;
+
+  uint16_t statusword() const {
+    static constexpr uint16_t bits[] = {0x00, 0x40, 0x21, 0x23, 0x27, 0x07, 0x0F, 0x08};
+    uint16_t sw = static_cast<uint16_t>(bits[static_cast<int>(state)] | SW_REMOTE);
+    switch (state) {
+      case St::SWITCHED_ON: case St::OP_ENABLED: case St::QUICK_STOP: case St::READY: case St::FAULT_REACTION:
+        sw |= SW_VOLTAGE_ENABLED;
+        break;
+      default:
+        break;
+    }
+    return sw;
+  }
+  void fault() {
+    fault_active = true;
+    if (state != St::FAULT && state != St::FAULT_REACTION) state = St::FAULT_REACTION;
+  }
+  void fault_reaction_done() {
+    if (state == St::FAULT_REACTION) state = St::FAULT;
+  }
+  void controlword(uint16_t cw) {
+    const bool rising_reset = (cw & 0x80) && !(last_cw & 0x80);
+    last_cw = cw;
+    const St s = state;
+    if (s == St::FAULT) {
+      if (rising_reset && !fault_active) state = St::SWITCH_ON_DISABLED;
+      return;
+    }
+    if (s == St::FAULT_REACTION || s == St::NOT_READY) return;
+    if (cw & 0x80) return;  // fault reset outside Fault: no transition
+    const bool disable_voltage = !(cw & 0x02);
+    const bool quick_stop = (cw & 0x06) == 0x02;
+    const bool shutdown = (cw & 0x07) == 0x06;
+    const bool switch_on = (cw & 0x0F) == 0x07;
+    const bool enable = (cw & 0x0F) == 0x0F;
+    switch (s) {
+      case St::SWITCH_ON_DISABLED:
+        if (shutdown) state = St::READY;
+        break;
+      case St::READY:
+        if (disable_voltage || quick_stop) state = St::SWITCH_ON_DISABLED;
+        else if (switch_on || enable) state = St::SWITCHED_ON;
+        break;
+      case St::SWITCHED_ON:
+        if (disable_voltage || quick_stop) state = St::SWITCH_ON_DISABLED;
+        else if (shutdown) state = St::READY;
+        else if (enable) state = St::OP_ENABLED;
+        break;
+      case St::OP_ENABLED:
+        if (disable_voltage) state = St::SWITCH_ON_DISABLED;
+        else if (quick_stop) state = St::QUICK_STOP;
+        else if (shutdown) state = St::READY;
+        else if (switch_on) state = St::SWITCHED_ON;
+        break;
+      case St::QUICK_STOP:
+        if (disable_voltage) state = St::SWITCH_ON_DISABLED;
+        else if (enable) state = St::OP_ENABLED;  // transition 16 (option codes 5-8)
+        break;
+      default:
+        break;
+    }
+  }
+  bool follows_target() const { return state == St::OP_ENABLED; }
+  bool braking() const { return state == St::QUICK_STOP || state == St::FAULT_REACTION; }
+};
+
+// ---- object dictionary -------------------------------------------------------------------------
+struct Obj {
+  OdEntry e;
+  int64_t value = 0;
+};
+
+class Od {
+ public:
+  void load(const std::vector<OdEntry>& entries, int node_id) {
+    objs_.clear();
+    objs_.reserve(entries.size());
+    for (const OdEntry& src : entries) {
+      OdEntry e = src;
+      if (e.size != 1 && e.size != 2 && e.size != 4 && e.size != 8) e.size = 4;
+      // A default of "$NODEID+base" read without a node id is the bare base: the COB-IDs of the
+      // predefined connection set (EMCY 0x1014, PDO communication records sub 1) get this node's
+      // id added when their node-id bits are empty.
+      const bool cob = (e.index == 0x1014 && e.subindex == 0) ||
+                       (((e.index >= 0x1400 && e.index < 0x1600) || (e.index >= 0x1800 && e.index < 0x1A00)) &&
+                        e.subindex == 1);
+      e.value = normalise(static_cast<uint64_t>(e.value), e.size, e.is_signed);
+      if (cob && (e.value & 0x7F) == 0) e.value |= node_id & 0x7F;
+      objs_.push_back(Obj{e, e.value});
+    }
+    std::sort(objs_.begin(), objs_.end(), [](const Obj& a, const Obj& b) {
+      return a.e.index != b.e.index ? a.e.index < b.e.index : a.e.subindex < b.e.subindex;
+    });
+    objs_.erase(std::unique(objs_.begin(), objs_.end(),
+                            [](const Obj& a, const Obj& b) { return a.e.index == b.e.index && a.e.subindex == b.e.subindex; }),
+                objs_.end());
+  }
+  void reset() {
+    for (Obj& o : objs_) o.value = o.e.value;
+  }
+  Obj* find(uint16_t index, uint8_t sub) {
+    auto it = lower(index, sub);
+    return (it != objs_.end() && it->e.index == index && it->e.subindex == sub) ? &*it : nullptr;
+  }
+  bool has_index(uint16_t index) {
+    auto it = lower(index, 0);
+    return it != objs_.end() && it->e.index == index;
+  }
+  int64_t get(uint16_t index, uint8_t sub, int64_t fallback = 0) {
+    const Obj* o = find(index, sub);
+    return o ? o->value : fallback;
+  }
+  void set(uint16_t index, uint8_t sub, int64_t raw) {
+    if (Obj* o = find(index, sub)) o->value = normalise(static_cast<uint64_t>(raw), o->e.size, o->e.is_signed);
+  }
+
+ private:
+  std::vector<Obj>::iterator lower(uint16_t index, uint8_t sub) {
+    return std::lower_bound(objs_.begin(), objs_.end(), std::make_pair(index, sub), [](const Obj& o, const std::pair<uint16_t, uint8_t>& k) {
+      return o.e.index != k.first ? o.e.index < k.first : o.e.subindex < k.second;
+    });
+  }
+  std::vector<Obj> objs_;
+};
+
+struct PdoEntry {
+  uint16_t index = 0;
+  uint8_t sub = 0;
+  uint8_t size = 0;
+  bool is_signed = false;
+};
+
+struct Pdo {
+  uint32_t cob = 0;
+  int n = 0;
+  int bytes = 0;
+  PdoEntry e[8];
+};
+
+struct FaultCmd {
+  bool on = false;
+  bool emcy = true;
+};
+
+// Many producers (Python threads) into one SPSC ring: producers take turns on a spin flag; the
+// consumer (the core's thread) never touches it.
+template <class T, size_t N>
+class MpscRing {
+ public:
+  bool push(const T& item) {
+    while (lock_.test_and_set(std::memory_order_acquire)) {
+    }
+    const bool ok = ring_.push(item);
+    lock_.clear(std::memory_order_release);
+    return ok;
+  }
+  bool pop(T& item) { return ring_.pop(item); }
+
+ private:
+  SpscRing<T, N> ring_;
+  std::atomic_flag lock_ = ATOMIC_FLAG_INIT;
+};
+
+}  // namespace
+
+// =================================================================================================
+struct SimDrive::Impl {
+  int node_id = 1;
+  int64_t initial_counts = 0;
+  Od od;
+  StateMachine sm;
+
+  // the motor
+  double pos = 0.0, vel = 0.0, ferr = 0.0;
+  bool has_target = false;
+  int64_t target = 0;
+  bool ferr_active = false;
+  double ferr_since = 0.0;
+  double t = 0.0;  // simulated time, s (the interpolation period per SYNC)
+  uint64_t n_syncs = 0;
+
+  // configuration read at NMT start
+  Pdo rpdo[2], tpdo[2];
+  int n_rpdo = 0, n_tpdo = 0;
+  double dt = 0.002, qs_dec = 0.0, ferr_window = 4294967296.0, ferr_timeout = 0.0;
+  int mode_op = 0;
+  int cons_node = 0;
+  int64_t cons_time_ns = 0;
+  int abort_option = 0;
+  bool cons_heard = false;
+  int64_t cons_last_ns = 0;
+
+  // NMT and heartbeat producer
+  int nmt = 0;
+  int64_t hb_next_ns = -1;  // -1: not producing
+  bool hb_dropped = false;  // as last taken from the injection
+
+  std::vector<std::pair<int64_t, Frame>> delayed;  // TPDOs held back by delay_tpdo, in release order
+
+  // injections
+  MpscRing<FaultCmd, 64> faults;
+  std::atomic<bool> inj_drop_hb{false}, inj_silent{false};
+  std::atomic<double> inj_lag{0.004}, inj_delay{0.0};
+
+  // read-outs
+  std::atomic<double> out_pos{0.0}, out_vel{0.0};
+  std::atomic<uint16_t> out_sw{0};
+  std::atomic<int> out_nmt{0};
+  std::atomic<uint64_t> out_syncs{0};
+
+  uint16_t statusword() const {
+    uint16_t sw = sm.statusword();
+    if (ferr_active) sw |= SW_FOLLOWING_ERROR;
+    return sw;
+  }
+
+  void publish() {
+    out_pos.store(pos, std::memory_order_relaxed);
+    out_vel.store(vel, std::memory_order_relaxed);
+    out_sw.store(statusword(), std::memory_order_relaxed);
+    out_nmt.store(nmt, std::memory_order_relaxed);
+    out_syncs.store(n_syncs, std::memory_order_relaxed);
+  }
+
+  void emcy(uint16_t code, uint8_t reg, int64_t t_ns, std::vector<Frame>& out) {
+    out.push_back(make_frame(COB_EMCY + node_id, t_ns,
+                             {static_cast<uint8_t>(code & 0xFF), static_cast<uint8_t>(code >> 8), reg, 0, 0, 0, 0, 0}));
+  }
+
+  void raise(uint16_t code, bool send_emcy, int64_t t_ns, std::vector<Frame>& out) {
+    sm.fault();
+    od.set(0x1001, 0, 0x01);
+    od.set(0x603F, 0, code);
+    if (send_emcy) emcy(code, 0x01, t_ns, out);
+  }
+
+  void take_injections(int64_t t_ns, std::vector<Frame>& out) {
+    FaultCmd c;
+    while (faults.pop(c)) {
+      if (c.on) {
+        raise(EMCY_GENERIC, c.emcy, t_ns, out);
+      } else {
+        sm.fault_active = false;
+        ferr_active = false;
+        od.set(0x1001, 0, 0);
+        od.set(0x603F, 0, 0);
+        emcy(0, 0, t_ns, out);  // EMCY reset
+      }
+    }
+    const bool drop = inj_drop_hb.load(std::memory_order_relaxed);
+    if (drop != hb_dropped) {
+      hb_dropped = drop;
+      if (!drop) schedule_heartbeat(t_ns);  // producing again from now
+    }
+  }
+
+  void schedule_heartbeat(int64_t from_ns) {
+    const int64_t ms = od.get(0x1017, 0);
+    hb_next_ns = (nmt != 0 && ms > 0) ? from_ns + ms * 1000000 : -1;
+  }
+
+  double period() {
+    const Obj* v = od.find(0x60C2, 1);
+    const Obj* i = od.find(0x60C2, 2);
+    if (!v || !i) return 0.002;
+    const double p = static_cast<double>(v->value) * std::pow(10.0, static_cast<double>(i->value));
+    return (std::isfinite(p) && p > 0.0) ? p : 0.002;
+  }
+
+  int read_pdo_maps(uint16_t com_base, uint16_t map_base, Pdo* pdos) {
+    int n = 0;
+    for (uint16_t k = 0; k < 2; ++k) {
+      const int64_t cob = od.get(static_cast<uint16_t>(com_base + k), 1, 0x80000000LL);
+      if (cob & 0x80000000LL) continue;
+      Pdo& p = pdos[n];
+      p = Pdo{};
+      p.cob = static_cast<uint32_t>(cob & 0x7FF);
+      const int64_t count = std::min<int64_t>(od.get(static_cast<uint16_t>(map_base + k), 0), 8);
+      for (int64_t j = 1; j <= count; ++j) {
+        const uint32_t m = static_cast<uint32_t>(od.get(static_cast<uint16_t>(map_base + k), static_cast<uint8_t>(j)));
+        const uint16_t index = static_cast<uint16_t>(m >> 16);
+        const uint8_t sub = static_cast<uint8_t>((m >> 8) & 0xFF);
+        const Obj* o = od.find(index, sub);
+        if (!o) o = od.find(index, 0);  // a variable mapped with a subindex
+        if (!o || p.bytes + o->e.size > 8) continue;
+        p.e[p.n++] = PdoEntry{o->e.index, o->e.subindex, o->e.size, o->e.is_signed};
+        p.bytes += o->e.size;
+      }
+      ++n;
+    }
+    return n;
+  }
+
+  void nmt_start() {
+    nmt = 5;
+    n_rpdo = read_pdo_maps(0x1400, 0x1600, rpdo);
+    n_tpdo = read_pdo_maps(0x1800, 0x1A00, tpdo);
+    dt = period();
+    mode_op = static_cast<int>(od.get(0x6060, 0));
+    qs_dec = static_cast<double>(od.get(0x6085, 0));
+    ferr_window = static_cast<double>(od.get(0x6065, 0, 4294967295LL));
+    ferr_timeout = static_cast<double>(od.get(0x6066, 0)) * 1e-3;
+    const uint32_t hb = static_cast<uint32_t>(od.get(0x1016, 1));
+    cons_node = static_cast<int>((hb >> 16) & 0xFF);
+    cons_time_ns = static_cast<int64_t>(hb & 0xFFFF) * 1000000;
+    if (cons_node == 0) cons_time_ns = 0;
+    cons_heard = false;
+    abort_option = static_cast<int>(od.get(0x6007, 0));
+  }
+
+  void nmt_reset(uint8_t cmd, int64_t t_ns, std::vector<Frame>& out) {
+    n_rpdo = n_tpdo = 0;
+    cons_node = 0;
+    cons_time_ns = 0;
+    cons_heard = false;
+    delayed.clear();
+    if (cmd == NMT_RESET_NODE) {
+      od.reset();
+      sm = StateMachine{};
+      sm.state = St::SWITCH_ON_DISABLED;
+      ferr_active = false;
+      ferr = 0.0;
+    }
+    has_target = false;
+    out.push_back(make_frame(COB_HEARTBEAT + node_id, t_ns, {0x00}));  // boot-up
+    nmt = 127;
+    schedule_heartbeat(t_ns);
+  }
+
+  // -- SDO server ------------------------------------------------------------------------------
+  int64_t live_value(uint16_t index, int64_t stored) {
+    switch (index) {
+      case 0x6041: return statusword();
+      case 0x6064: return wrap32(round_i(pos));
+      case 0x606C: return round_i(vel);
+      case 0x60F4: return round_i(ferr);
+      case 0x6061: return od.get(0x6060, 0);
+      default: return stored;
+    }
+  }
+
+  void sdo_abort(const uint8_t* req, uint32_t code, int64_t t_ns, std::vector<Frame>& out) {
+    out.push_back(make_frame(COB_SDO_TX + node_id, t_ns,
+                             {0x80, req[1], req[2], req[3], static_cast<uint8_t>(code & 0xFF), static_cast<uint8_t>((code >> 8) & 0xFF),
+                              static_cast<uint8_t>((code >> 16) & 0xFF), static_cast<uint8_t>(code >> 24)}));
+  }
+
+  void on_sdo(const Frame& f, int64_t t_ns, std::vector<Frame>& out) {
+    if (f.len < 4) return;
+    uint8_t req[8] = {};
+    std::memcpy(req, f.data, std::min<size_t>(f.len, 8));
+    const uint8_t cmd = req[0];
+    const int ccs = cmd >> 5;
+    const uint16_t index = static_cast<uint16_t>(req[1] | (req[2] << 8));
+    const uint8_t sub = req[3];
+    if (ccs == 4) return;  // the client aborts: no answer
+    if (ccs != 1 && ccs != 2) return sdo_abort(req, SDO_BAD_COMMAND, t_ns, out);  // segments, blocks
+    const bool expedited = cmd & 0x02;
+    if (ccs == 1 && !expedited) return sdo_abort(req, SDO_BAD_COMMAND, t_ns, out);  // segmented download
+    if (!od.has_index(index)) return sdo_abort(req, SDO_NO_OBJECT, t_ns, out);
+    Obj* o = od.find(index, sub);
+    if (!o) return sdo_abort(req, SDO_NO_SUBINDEX, t_ns, out);
+    if (ccs == 1) {
+      if (!o->e.writable) return sdo_abort(req, SDO_READ_ONLY, t_ns, out);
+      const bool size_indicated = cmd & 0x01;
+      const int n = size_indicated ? 4 - ((cmd >> 2) & 0x03) : o->e.size;
+      if (n != o->e.size || f.len < 4 + n) return sdo_abort(req, SDO_LENGTH, t_ns, out);
+      const int64_t value = normalise(decode_le(req + 4, n), o->e.size, o->e.is_signed);
+      o->value = value;
+      if (index == 0x6040) sm.controlword(static_cast<uint16_t>(value));
+      if (index == 0x1017) schedule_heartbeat(t_ns);
+      out.push_back(make_frame(COB_SDO_TX + node_id, t_ns, {0x60, req[1], req[2], req[3], 0, 0, 0, 0}));
+      return;
+    }
+    if (!o->e.readable) return sdo_abort(req, SDO_WRITE_ONLY, t_ns, out);
+    if (o->e.size > 4) return sdo_abort(req, SDO_BAD_COMMAND, t_ns, out);  // would need a segmented upload
+    Frame a = make_frame(COB_SDO_TX + node_id, t_ns, {static_cast<uint8_t>(0x43 | ((4 - o->e.size) << 2)), req[1], req[2], req[3], 0, 0, 0, 0});
+    encode_le(a.data + 4, o->e.size, live_value(index, o->value));
+    out.push_back(a);
+  }
+
+  // -- PDOs and the cycle ------------------------------------------------------------------------
+  void on_rpdo(const Pdo& p, const Frame& f) {
+    if (f.len < p.bytes) return;  // too short: ignored
+    int offset = 0;
+    for (int i = 0; i < p.n; ++i) {
+      const PdoEntry& e = p.e[i];
+      const int64_t value = normalise(decode_le(f.data + offset, e.size), e.size, e.is_signed);
+      offset += e.size;
+      od.set(e.index, e.sub, value);
+      if (e.index == 0x6040) {
+        sm.controlword(static_cast<uint16_t>(value));
+      } else if (e.index == 0x607A) {
+        target = value;
+        has_target = true;
+      }
+    }
+  }
+
+  int64_t pdo_value(const PdoEntry& e) {
+    switch (e.index) {
+      case 0x6041: return statusword();
+      case 0x6064: return wrap32(round_i(pos));
+      case 0x606C: return round_i(vel);
+      case 0x60F4: return round_i(ferr);
+      case 0x6061: return mode_op;
+      default: return od.get(e.index, e.sub);
+    }
+  }
+
+  void check_following_error(int64_t t_ns, std::vector<Frame>& out) {
+    if (std::fabs(ferr) <= ferr_window) {
+      ferr_active = false;
+      return;
+    }
+    if (!ferr_active) {
+      ferr_active = true;
+      ferr_since = t;
+    }
+    if (t - ferr_since >= ferr_timeout) raise(EMCY_FOLLOWING_ERROR, true, t_ns, out);
+  }
+
+  void on_sync(int64_t t_ns, std::vector<Frame>& out) {
+    ++n_syncs;
+    t += dt;
+    const double prev = pos;
+    if (sm.follows_target() && mode_op == MODE_CSP && has_target) {
+      const double goal = pos + static_cast<double>(wrap32(target - round_i(pos)));
+      const double lag = inj_lag.load(std::memory_order_relaxed);
+      const double gain = lag > 0 ? 1.0 - std::exp(-dt / lag) : 1.0;
+      pos += (goal - pos) * gain;
+      vel = (pos - prev) / dt;
+      ferr = goal - pos;
+      check_following_error(t_ns, out);
+    } else if (sm.braking()) {
+      const double dec = qs_dec * dt;
+      vel = std::copysign(std::max(std::fabs(vel) - dec, 0.0), vel);
+      pos += vel * dt;
+      ferr = 0.0;
+      if (vel == 0.0) sm.fault_reaction_done();
+    } else {
+      vel = 0.0;
+      ferr = 0.0;
+    }
+    if (inj_silent.load(std::memory_order_relaxed)) return;
+    const double delay = inj_delay.load(std::memory_order_relaxed);
+    for (int k = 0; k < n_tpdo; ++k) {
+      const Pdo& p = tpdo[k];
+      Frame fr;
+      fr.id = p.cob;
+      fr.t_ns = t_ns;
+      fr.len = static_cast<uint8_t>(p.bytes);
+      int offset = 0;
+      for (int i = 0; i < p.n; ++i) {
+        encode_le(fr.data + offset, p.e[i].size, pdo_value(p.e[i]));
+        offset += p.e[i].size;
+      }
+      if (delay > 0.0) {
+        delayed.emplace_back(t_ns + static_cast<int64_t>(std::llround(delay * 1e9)), fr);
+      } else {
+        out.push_back(fr);
+      }
+    }
+  }
+
+  void comm_error(int64_t t_ns, std::vector<Frame>& out) {
+    switch (abort_option) {
+      case 1:
+        raise(EMCY_HEARTBEAT, true, t_ns, out);
+        return;
+      case 2:
+        if (sm.state != St::FAULT && sm.state != St::FAULT_REACTION && sm.state != St::NOT_READY)
+          sm.state = St::SWITCH_ON_DISABLED;
+        break;
+      case 3:
+        if (sm.state == St::OP_ENABLED) sm.state = St::QUICK_STOP;
+        break;
+      default:
+        break;
+    }
+    emcy(EMCY_HEARTBEAT, 0x10, t_ns, out);  // communication error (error register bit 4)
+  }
+
+  void on_frame(const Frame& f, int64_t t_ns, std::vector<Frame>& out) {
+    take_injections(t_ns, out);
+    if (!(f.flags & (FLAG_ERROR | FLAG_RTR | FLAG_EXTENDED))) {
+      const uint32_t id = f.id;
+      if (id == COB_NMT) {
+        if (f.len >= 2 && (f.data[1] == 0 || f.data[1] == node_id)) {
+          const uint8_t cmd = f.data[0];
+          if (cmd == NMT_RESET_NODE || cmd == NMT_RESET_COMM) nmt_reset(cmd, t_ns, out);
+          else if (cmd == NMT_START) nmt_start();
+          else if (cmd == NMT_STOP) nmt = 4;
+          else if (cmd == NMT_PREOP) nmt = 127;
+        }
+      } else if (id == COB_SYNC) {
+        if (nmt == 5) on_sync(t_ns, out);
+      } else if (id == COB_SDO_RX + static_cast<uint32_t>(node_id)) {
+        if (nmt != 4) on_sdo(f, t_ns, out);
+      } else if (cons_time_ns > 0 && id == COB_HEARTBEAT + static_cast<uint32_t>(cons_node)) {
+        cons_heard = true;
+        cons_last_ns = t_ns;
+      } else if (nmt == 5) {
+        for (int k = 0; k < n_rpdo; ++k)
+          if (rpdo[k].cob == id) on_rpdo(rpdo[k], f);
+      }
+    }
+    publish();
+  }
+
+  void advance(int64_t t_ns, std::vector<Frame>& out) {
+    take_injections(t_ns, out);
+    if (hb_next_ns >= 0 && t_ns >= hb_next_ns) {
+      if (!hb_dropped && nmt != 0) out.push_back(make_frame(COB_HEARTBEAT + node_id, t_ns, {static_cast<uint8_t>(nmt)}));
+      const int64_t period = od.get(0x1017, 0) * 1000000;
+      if (period <= 0) {
+        hb_next_ns = -1;
+      } else {
+        while (hb_next_ns <= t_ns) hb_next_ns += period;  // one per advance: a late advance sends no burst
+      }
+    }
+    if (cons_time_ns > 0 && cons_heard && t_ns - cons_last_ns > cons_time_ns) {
+      cons_heard = false;  // armed again by the next heartbeat
+      comm_error(t_ns, out);
+    }
+    if (!delayed.empty()) {
+      size_t k = 0;
+      while (k < delayed.size() && delayed[k].first <= t_ns) {
+        Frame fr = delayed[k].second;
+        fr.t_ns = t_ns;
+        out.push_back(fr);
+        ++k;
+      }
+      if (k) delayed.erase(delayed.begin(), delayed.begin() + static_cast<std::ptrdiff_t>(k));
+    }
+    publish();
+  }
+};
+
+SimDrive::SimDrive(const SimDriveConfig& cfg) : impl_(new Impl) {
+  Impl& d = *impl_;
+  d.node_id = cfg.node_id;
+  d.initial_counts = cfg.initial_counts;
+  d.pos = static_cast<double>(cfg.initial_counts);
+  d.inj_lag.store(std::max(1e-4, cfg.lag_s));
+  d.od.load(cfg.od, cfg.node_id);
+  d.delayed.reserve(64);
+  d.publish();
+}
+
+SimDrive::~SimDrive() = default;
+
+void SimDrive::on_frame(const Frame& f, int64_t t_ns, std::vector<Frame>& out) { impl_->on_frame(f, t_ns, out); }
+void SimDrive::advance(int64_t t_ns, std::vector<Frame>& out) { impl_->advance(t_ns, out); }
+
+void SimDrive::set_fault(bool on, bool emcy) { impl_->faults.push(FaultCmd{on, emcy}); }
+void SimDrive::drop_heartbeat(bool on) { impl_->inj_drop_hb.store(on); }
+void SimDrive::set_lag(double seconds) { impl_->inj_lag.store(std::isfinite(seconds) ? std::max(1e-4, seconds) : 1e-4); }
+void SimDrive::delay_tpdo(double seconds) { impl_->inj_delay.store(std::isfinite(seconds) ? std::max(0.0, seconds) : 0.0); }
+void SimDrive::silence_tpdo(bool on) { impl_->inj_silent.store(on); }
+
+int SimDrive::node_id() const { return impl_->node_id; }
+double SimDrive::position_counts() const { return impl_->out_pos.load(std::memory_order_relaxed); }
+double SimDrive::velocity_counts() const { return impl_->out_vel.load(std::memory_order_relaxed); }
+uint16_t SimDrive::statusword() const { return impl_->out_sw.load(std::memory_order_relaxed); }
+int SimDrive::nmt_state() const { return impl_->out_nmt.load(std::memory_order_relaxed); }
+uint64_t SimDrive::syncs() const { return impl_->out_syncs.load(std::memory_order_relaxed); }
+
+// =================================================================================================
+namespace {
+struct BusCmd {
+  enum Kind : uint8_t { ERROR_FRAME, FAIL_SENDS } kind = ERROR_FRAME;
+  int n = 0;
+  char why[128] = "";
+};
+}  // namespace
+
+struct SimBus::Impl {
+  std::vector<std::unique_ptr<SimDrive>> drives;
+  std::vector<Frame> queue;  // answers not yet received, from `head`
+  size_t head = 0;
+  std::vector<Frame> scratch;
+  int64_t now_ns = 0;
+  int fail_left = 0;
+  char why[128] = "";
+  MpscRing<BusCmd, 64> cmds;
+
+  void take_commands() {
+    BusCmd c;
+    while (cmds.pop(c)) {
+      if (c.kind == BusCmd::ERROR_FRAME) {
+        Frame f;
+        f.t_ns = now_ns;
+        f.id = 0x04;  // CAN_ERR_CRTL: controller problem
+        f.flags = FLAG_ERROR;
+        f.len = 8;
+        queue.push_back(f);
+      } else {
+        fail_left = c.n;
+        std::memcpy(why, c.why, sizeof why);
+      }
+    }
+  }
+
+  void collect() {
+    if (head > 0 && head == queue.size()) {
+      queue.clear();
+      head = 0;
+    } else if (head > 256 && head * 2 > queue.size()) {
+      queue.erase(queue.begin(), queue.begin() + static_cast<std::ptrdiff_t>(head));
+      head = 0;
+    }
+    queue.insert(queue.end(), scratch.begin(), scratch.end());
+    scratch.clear();
+  }
+};
+
+SimBus::SimBus(const std::vector<SimDriveConfig>& drives) : impl_(new Impl) {
+  for (const SimDriveConfig& c : drives) impl_->drives.emplace_back(new SimDrive(c));
+  impl_->queue.reserve(256);
+  impl_->scratch.reserve(64);
+}
+
+SimBus::~SimBus() = default;
+
+void SimBus::advance(int64_t t_ns) {
+  Impl& b = *impl_;
+  b.now_ns = t_ns;
+  b.take_commands();
+  for (auto& d : b.drives) d->advance(t_ns, b.scratch);
+  b.collect();
+}
+
+bool SimBus::recv(Frame& f) {
+  Impl& b = *impl_;
+  b.take_commands();
+  if (b.head >= b.queue.size()) return false;
+  f = b.queue[b.head++];
+  return true;
+}
+
+bool SimBus::send(const Frame& f) {
+  Impl& b = *impl_;
+  b.take_commands();
+  if (b.fail_left > 0) {
+    --b.fail_left;
+    return false;
+  }
+  for (auto& d : b.drives) d->on_frame(f, b.now_ns, b.scratch);
+  b.collect();
+  return true;
+}
+
+const char* SimBus::error() const { return impl_->why; }
+
+void SimBus::inject_error_frame() {
+  BusCmd c;
+  c.kind = BusCmd::ERROR_FRAME;
+  impl_->cmds.push(c);
+}
+
+void SimBus::fail_sends(int n, const std::string& why) {
+  BusCmd c;
+  c.kind = BusCmd::FAIL_SENDS;
+  c.n = std::max(0, n);
+  std::strncpy(c.why, why.c_str(), sizeof c.why - 1);
+  c.why[sizeof c.why - 1] = '\0';
+  impl_->cmds.push(c);
+}
+
+int SimBus::drive_index(int node_id) const {
+  for (size_t i = 0; i < impl_->drives.size(); ++i)
+    if (impl_->drives[i]->node_id() == node_id) return static_cast<int>(i);
+  return -1;
+}
+
+SimDrive& SimBus::drive(int i) { return *impl_->drives.at(static_cast<size_t>(i)); }
+int SimBus::n_drives() const { return static_cast<int>(impl_->drives.size()); }
+
+}  // namespace fivebar
