@@ -8,6 +8,10 @@
   <maintainer email="fivebar-packing@example.com">fivebar_packing maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- The native motor core: a pybind11 extension that setup.py compiles with the system's C++17
+       compiler (pybind11's setuptools helpers; `pip install -r requirements.txt`). -->
+  <build_depend>python3-pybind11</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>

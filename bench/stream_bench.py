@@ -98,6 +98,7 @@ def measure(duration: float, source: Path, workdir: Path, timeout: float) -> dic
                 p.wait(5.0)
             except subprocess.TimeoutExpired:
                 p.kill()
+        ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     return dict(cpu_percent=round(100 * (c1 - c0) / (w1 - w0), 1), received_hz=round((n1 - n0) / (w1 - w0), 1),
@@ -108,7 +109,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--label', required=True, help='the key in bench/results/stream.json (e.g. before, after)')
     ap.add_argument('--duration', type=float, default=20.0, help='measured stretch, s')
-    ap.add_argument('--source', type=Path, default=ROOT, help="folder holding the fivebar_packing package trajectory_node runs from")
+    ap.add_argument('--source', type=Path, default=ROOT, help="trajectory_node's fivebar_packing: its folder")
     ap.add_argument('--timeout', type=float, default=180.0, help='give up if the cell is not cycling by then, s')
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='stream_bench_'))

@@ -48,6 +48,16 @@ def test_colcon_build_installs_ros2_run_layout(tmp_path):
     for cfg in (ROOT / 'config').iterdir():
         assert (share / 'config' / cfg.name).is_file(), cfg.name
     assert (share / 'launch' / 'packing_cell.launch.py').is_file()
+    # the native motor core was compiled by colcon and imports from install/
+    site = next(prefix.glob('lib/python3*/site-packages'))
+    assert list((site / 'fivebar_packing').glob('_motor_core*.so')), 'colcon did not build the motor core'
+    probe = ('import fivebar_packing._motor_core as m, sys; '
+             'assert m.__file__.startswith(sys.argv[1]), m.__file__; '
+             'core = m.Core(m.ScriptedBus(), m.Config()); core.step(1, 1); print(m.__file__)')
+    # -S and another folder: neither the venv's editable finder nor the source tree is on the path
+    imported = subprocess.run([sys.executable, '-S', '-c', probe, str(prefix)], capture_output=True, text=True,
+                              env={'PYTHONPATH': str(site), 'PATH': '/usr/bin:/bin'}, cwd=tmp_path, timeout=60)
+    assert imported.returncode == 0, imported.stdout + imported.stderr
 
 
 def test_launch_file_compiles_and_names_the_three_nodes():

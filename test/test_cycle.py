@@ -139,3 +139,42 @@ def test_a_restart_in_mid_carry_picks_no_second_package(profile):
     for a, b in itertools.pairwise(names):
         assert not (a == 'pick:P' and b == 'pick:P'), names
     assert seq2.packages == names.count('place:M') + names.count('place:N')
+
+
+def test_restarts_keep_cycles_as_pairs_of_packages_and_count_each_place_once(profile):
+    """Faults at several points of the cycle (the drives stop, the bridge reports ready, the cell
+    restarts from there through P): every place counted once, cycles = packages // 2, never back."""
+    seq = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10), initial=np.array([0.3, -1.0]))
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    t, places, seen = 0.0, 0, []
+    for frac in (0.1, 0.35, 0.6, 0.85, 0.5, 1.3):  # of a cycle, between faults
+        for tt in np.arange(t, t + frac * profile.cycle_s, 5 * DT):
+            places += sum(e.startswith('place') for e in seq.advance(tt))
+            seen.append((seq.packages, seq.cycles))
+        t = tt + 5 * DT
+        held = seq.setpoint(tt).pos
+        seq.hold_at(tt, held)
+        seq.start(tt + 0.2, held, np.zeros(2))
+    assert places == seq.packages >= 6
+    assert all(c == p // 2 for p, c in seen)
+    assert all(a <= b for a, b in itertools.pairwise(p for p, _ in seen))
+    assert seq.state()['cycles'] == seq.packages // 2 and seq.state()['packages_placed'] == places
+
+
+def test_the_plan_revision_changes_with_every_new_plan_and_only_then(profile):
+    seq = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10))
+    seq.offer_profile(profile)
+    r0 = seq.revision
+    seq.start(0.0)
+    assert seq.revision > r0
+    seq.advance(0.001)
+    r1 = seq.revision
+    seq.advance(0.002)
+    seq.setpoints(np.array([0.1, 0.2]))
+    assert seq.revision == r1  # same move, nothing new
+    seq.advance(10.0)  # the move ended: cycling now
+    assert seq.phase == Phase.CYCLING and seq.revision > r1
+    r2 = seq.revision
+    seq.stop(10.0)
+    assert seq.revision > r2

@@ -5,6 +5,7 @@ Deterministic: no threads, no sleeps, no wall clock. Time is what the test passe
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from pathlib import Path
@@ -155,7 +156,8 @@ def test_reset_gives_bootup_then_heartbeat_at_the_producer_period():
         beats += [f for f in m.advance(1) if f[1] == 0x701]
     assert len(beats) == 4
     assert all(f[3] == b'\x7f' for f in beats)
-    assert [b - a for a, b in zip([f[0] for f in beats], [f[0] for f in beats][1:])] == [50 * MS] * 3
+    times = [f[0] for f in beats]
+    assert [b - a for a, b in itertools.pairwise(times)] == [50 * MS] * 3
     m.nmt(0x01, 1)
     assert [f[3] for f in m.advance(50) if f[1] == 0x701] == [b'\x05']
     m.nmt(0x02, 1)
@@ -318,15 +320,16 @@ def test_csp_follows_through_the_lag_and_wraps_int32():
     for _ in range(10):
         frames = m.cycle(1, target=target32)
         prev = pos
-        pos += (start + 1000 - pos) * gain
-        (sw, p32), = tpdo1(frames, 1)
+        goal = pos + (start + 1000 - round(pos))  # as the drive: the wrapped difference from round(pos)
+        pos += (goal - pos) * gain
+        (_sw, p32), = tpdo1(frames, 1)
         assert p32 == ((round(pos) + (1 << 31)) % (1 << 32)) - (1 << 31)
         assert tpdo2(frames, 1) == [round((pos - prev) / 0.002)]
     assert d.position_counts == pytest.approx(pos)  # unwrapped: past 2^31
     assert d.position_counts > (1 << 31)
     assert p32 < 0
     assert d.velocity_counts == pytest.approx((pos - prev) / 0.002)
-    assert m.read(1, 0x60F4)[4:] == struct.pack('<i', round(start + 1000 - pos))
+    assert m.read(1, 0x60F4)[4:] == struct.pack('<i', round(goal - pos))
 
 
 def test_quick_stop_ramps_down_at_0x6085_and_stays():
@@ -356,7 +359,7 @@ def test_quick_stop_ramps_down_at_0x6085_and_stays():
 
 def test_following_error_faults_with_emcy_8611_and_bit_13():
     m = Master(1, lag_s=0.004)
-    configure(m, 1, window=100, timeout_ms=4, qs_dec=10_000_000)
+    configure(m, 1, window=100, timeout_ms=4, qs_dec=2_000_000_000)
     enable(m, 1)
     frames = m.cycle(1, target=10_000)
     sw = tpdo1(frames, 1)[0][0]
@@ -444,9 +447,10 @@ def test_delay_tpdo_and_silence_tpdo():
 
 
 def test_lost_master_heartbeat_quick_stops_the_drives():
-    m = Master(1, 2, lag_s=0.0001)
+    """The master process dies: its heartbeat stops, and both drives quick-stop on their own."""
+    m = Master(1, 2, lag_s=0.05)
     for n in (1, 2):
-        configure(m, n, consumer_ms=50, qs_dec=100_000, hb_ms=0)
+        configure(m, n, consumer_ms=50, qs_dec=1_000_000, hb_ms=0)
     m.nmt(0x01)
     for cw in (0x06, 0x07, 0x0F):
         for n in (1, 2):
@@ -455,26 +459,33 @@ def test_lost_master_heartbeat_quick_stops_the_drives():
     for k in range(1, 20):
         if k % 5 == 0:
             m.send(0x700 + MASTER, b'\x05')  # the master's heartbeat, every 10 ms
+            t_last = m.t
         for n in (1, 2):
-            m.rpdo(n, target=200 * k)
+            m.rpdo(n, target=20_000)
         frames = m.sync()
         assert [f for f in frames if f[1] in (0x81, 0x82)] == []
     d1, d2 = m.bus.drive(1), m.bus.drive(2)
-    assert d1.velocity_counts == pytest.approx(100_000, rel=1e-3)
-    # the master dies: no RPDO, no heartbeat, SYNC still (another master's, or none at all)
-    emcys = []
-    for _ in range(30):
-        emcys += [f for f in m.sync() if f[1] in (0x81, 0x82)]
+    assert d1.velocity_counts > 100_000
+    # no more RPDOs nor heartbeats (the SYNC goes on: a test stand-in for the drives' own clock)
+    emcys, syncs = [], 0
+    while not emcys:
+        emcys = [f for f in m.sync() if f[1] in (0x81, 0x82)]
+        syncs += 1
+        assert state_bits(d1.statusword) in (OP_ENABLED, QUICK_STOP)
+    assert 50 * MS < m.t - t_last <= (50 + PERIOD_MS) * MS  # the first advance past 0x1016's time
     assert [(f[1], f[3]) for f in emcys] == [(0x81, bytes([0x30, 0x81, 0x10, 0, 0, 0, 0, 0])),
                                              (0x82, bytes([0x30, 0x81, 0x10, 0, 0, 0, 0, 0]))]
     assert state_bits(d1.statusword) == QUICK_STOP and state_bits(d2.statusword) == QUICK_STOP
-    assert 0 < d1.velocity_counts < 100_000
-    for _ in range(600):
+    v = d1.velocity_counts
+    assert v > 0
+    while v > 0:
         m.sync()
-    assert d1.velocity_counts == 0.0 and d2.velocity_counts == 0.0
+        assert d1.velocity_counts == pytest.approx(max(v - 2000, 0.0))
+        v = d1.velocity_counts
+    assert d2.velocity_counts == 0.0 and state_bits(d1.statusword) == QUICK_STOP
 
 
-@pytest.mark.parametrize('option, state', [(0, OP_ENABLED), (1, FAULT_REACTION), (2, SOD)])
+@pytest.mark.parametrize('option, state', [(0, OP_ENABLED), (1, FAULT), (2, SOD), (3, QUICK_STOP)])
 def test_abort_connection_options(option, state):
     m = Master(1, lag_s=0.0001)
     configure(m, 1, consumer_ms=20, abort_option=option, qs_dec=1_000)
@@ -483,7 +494,7 @@ def test_abort_connection_options(option, state):
     m.send(0x700 + MASTER, b'\x05')
     frames = []
     for _ in range(11):
-        frames += m.cycle(1, target=100)
+        frames += m.sync()  # the master is gone: no RPDO (its enable would leave Quick Stop, transition 16)
     reg = 0x01 if option == 1 else 0x10
     assert [f[3] for f in frames if f[1] == 0x81] == [bytes([0x30, 0x81, reg, 0, 0, 0, 0, 0])]
     assert state_bits(m.bus.drive(1).statusword) == state
@@ -515,3 +526,7 @@ def test_drive_lookup_and_frame_checks():
     d = m.bus.drive(1)
     del m
     assert d.nmt_state == 0  # the drive keeps its bus alive
+
+
+def test_simbus_is_a_bus():
+    assert issubclass(mc.SimBus, mc.Bus)

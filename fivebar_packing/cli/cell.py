@@ -10,7 +10,8 @@ process the motor-rate paths suffer from the shared GIL: an in-process subscribe
 beside an executor. So each node gets its own process (the CAN loop a further one of its own),
 and packing_cell starts, watches and stops them.
 
-`--cycles N` ends it after N double cycles (2N packages); 0 runs until Ctrl-C. A full crate in
+`--cycles N` ends it after N double cycles, that is 2N packages placed in this run, however many
+stops and recoveries came between (each restart goes back to P); 0 runs until Ctrl-C. A full crate in
 simulation is swapped for an empty one after `--crate-swap-s` and cycling resumes. Ctrl-C (or the
 last cycle) stops the motion through trajectory/stop, then the nodes in order (trajectory, CAN
 bridge: drives disabled, NMT stop, bus and log closed; synthesis), and exits 0.
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                         print(f'  {name}: {cell.last_line(name)}', file=sys.stderr)
                     code = 1
                     break
-                if args.cycles and snap['cycles'] >= args.cycles:
+                if args.cycles and snap['placed_run'] >= 2 * args.cycles:
                     break
                 # In simulation only, a stop because the setpoint stream stalled (this machine was
                 # too busy) is recovered after a second, as an operator would; drive faults are not.
@@ -216,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                     if time.monotonic() - full_since >= args.crate_swap_s and resume_client.service_is_ready():
                         resume_client.call_async(Trigger.Request())
                         full_since = None
-                if snap['cycles'] == 0 and snap['state'] in ('?', 'idle') and \
+                if snap['placed_run'] == 0 and snap['state'] in ('?', 'idle') and \
                         time.monotonic() - t_start > args.start_timeout_s:
                     print(f'packing_cell: the cell is not cycling after {args.start_timeout_s} s; '
                           f'see {args.log_dir}', file=sys.stderr)
@@ -238,9 +239,11 @@ def main(argv: list[str] | None = None) -> int:
         codes = cell.stop()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    print(f"packing_cell: {'interrupted' if interrupted else 'done'} after {final['cycles']} cycles, "
-          f"{final['packages_placed']} packages placed; {recoveries} stream-stall recoveries; "
-          f"node exit codes {codes}", flush=True)
+    placed = final['placed_run']
+    print(f"packing_cell: {'interrupted' if interrupted else 'done'} after {placed // 2} cycles, "
+          f"{placed} packages placed (trajectory_node's cycle_state: {final['cycles']} cycles, "
+          f"{final['packages_placed']} packages); {recoveries} stream-stall recoveries; node exit codes {codes}",
+          flush=True)
     if any(c not in (0, None) for c in codes.values()):
         code = code or 1
     return code

@@ -34,6 +34,8 @@ from visualization_msgs.msg import MarkerArray
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+# Faster than 10 Hz: watched only with watch_stream.
+FULL_RATE = ('joint_trajectory', 'joint_states', 'markers')
 # (relative topic, type, QoS, silent after s; 0 = latched: once is enough): what a running cell
 # publishes. cycle_event comes on arrival at P, M, N only, seconds apart, and not at all while
 # holding; its silence is judged over a whole slow cycle.
@@ -70,8 +72,10 @@ class CellMonitor:
     """Subscriptions to every expected topic of one cell and the status they add up to."""
 
     def __init__(self, node: Node, namespace: str = '/fivebar', watch_stream: bool = True):
-        """watch_stream=False leaves the 500 Hz setpoint stream alone and takes its rate from
-        the CAN bridge's diagnostics (packing_cell does, to keep its own CPU use low)."""
+        """watch_stream=False subscribes to nothing faster than 10 Hz (packing_cell does, to keep
+        its own CPU use low): not the 500 Hz setpoint stream, whose rate then comes from the CAN
+        bridge's diagnostics, nor joint_states or the markers; the angles come from the drives'
+        diagnostics (1 Hz)."""
         self.node = node
         self.watch_stream = watch_stream
         self.namespace = '/' + namespace.strip('/')
@@ -85,13 +89,18 @@ class CellMonitor:
         self.bus: dict[str, str] = {}
         self.bus_level = DiagnosticStatus.STALE
         self.last_fault = ''
+        self.places = 0  # place events received
+        self._placed_base = 0  # packages_placed of cycle_state before the node's counters restarted
+        self._placed_last = 0
         self._syncs: deque[tuple[float, int]] = deque(maxlen=10)
         self._lock = threading.Lock()
         for rel, msg_type, qos, silent_after in EXPECTED:
             topic = rel if rel.startswith('/') else f'{self.namespace}/{rel}'
-            self.seen[topic] = TopicSeen(silent_after)
-            if rel == 'joint_trajectory' and not watch_stream:
+            if rel in FULL_RATE and not watch_stream:
+                if rel == 'joint_trajectory':  # its arrivals then come from the diagnostics
+                    self.seen[topic] = TopicSeen(silent_after)
                 continue
+            self.seen[topic] = TopicSeen(silent_after)
             # the motor-rate stream and the markers are only counted: no need to unpack them
             raw = rel in ('joint_trajectory', 'markers')
             node.create_subscription(msg_type, topic, self._handler(topic, rel), qos, raw=raw)
@@ -106,8 +115,13 @@ class CellMonitor:
     def _take(self, rel: str, msg: Any) -> None:
         if rel == 'cycle_state':
             self.cycle_state = json.loads(msg.data)
+            placed = int(self.cycle_state.get('packages_placed', 0))
+            if placed < self._placed_last:  # trajectory_node restarted: its counters begin at 0
+                self._placed_base += self._placed_last
+            self._placed_last = placed
         elif rel == 'cycle_event':
             self.last_event = msg.data
+            self.places += msg.data.startswith('place')
         elif rel == 'can_bridge/state':
             self.bridge_state = json.loads(msg.data)
             if self.bridge_state.get('state') == 'fault':
@@ -149,9 +163,13 @@ class CellMonitor:
             return {
                 'state': cs.get('state', '?'), 'cycles': cs.get('cycles', 0),
                 'packages_placed': cs.get('packages_placed', 0),
+                # since this monitor started, across restarts of trajectory_node: its counter
+                # (the events may miss a place made before this subscription matched) or the
+                # place events seen (the counter lags them by up to a cycle_state period)
+                'placed_run': max(self._placed_base + self._placed_last, self.places),
                 'crate': f"{cs.get('crate_fill', 0)}/{cs.get('crate_capacity', '?')}",
                 'last_event': self.last_event, 'bridge': self.bridge_state.get('state', '?'),
-                'angles': dict(zip(self.joints.name, self.joints.position, strict=False)) if self.joints else {},
+                'angles': self._angles(),
                 'following_errors': {k: v.get('following_error_rad', '?') for k, v in self.drives.items()},
                 'motor_rate_hz': rate,
                 'stream_rate_hz': (self.seen[f'{self.namespace}/joint_trajectory'].rate(now) if self.watch_stream
@@ -160,6 +178,15 @@ class CellMonitor:
                 'silent': [t for t, s in self.seen.items() if s.silent(now)],
                 'cycle_s': self.mechanism.get('cycle_s'),
             }
+
+
+    def _angles(self) -> dict[str, float]:
+        if self.joints is not None:
+            return dict(zip(self.joints.name, self.joints.position, strict=False))
+        try:
+            return {k: float(v['position_rad']) for k, v in self.drives.items() if 'position_rad' in v}
+        except ValueError:
+            return {}
 
 
 def render_plain(s: dict[str, Any]) -> str:

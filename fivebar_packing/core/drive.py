@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import _motor_core
+
 INT32_SPAN = 1 << 32
 
 
@@ -96,21 +98,9 @@ class SetpointWindow:
         return float(self.t[-1])
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Position and velocity at t by cubic Hermite interpolation; None past the look-ahead."""
-        if t > self.end + 1e-9:
-            return None
-        if t <= self.t[0] or self.t.size == 1:
-            return self.pos[0].copy(), self.vel[0].copy()
-        k = int(np.searchsorted(self.t, t, side='right')) - 1
-        k = min(k, self.t.size - 2)
-        h = self.t[k + 1] - self.t[k]
-        s = (t - self.t[k]) / h
-        p0, p1, v0, v1 = self.pos[k], self.pos[k + 1], self.vel[k], self.vel[k + 1]
-        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-        pos = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
-        dh00, dh10, dh01, dh11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
-        vel = (dh00 * p0 + dh01 * p1) / h + dh10 * v0 + dh11 * v1
-        return pos, vel
+        """Position and velocity at t by cubic Hermite interpolation; None past the look-ahead.
+        The motor core's own sampling (native), so the bus and this agree exactly."""
+        return _motor_core.sample_window(self.t, self.pos, self.vel, t)
 
 
 def check_window(names: list[str], expected: tuple[str, ...], t: np.ndarray, pos: np.ndarray,
@@ -127,42 +117,13 @@ def check_window(names: list[str], expected: tuple[str, ...], t: np.ndarray, pos
         raise SetpointError('no points')
     if vel is None or acc is None:
         raise SetpointError('every point needs positions, velocities and accelerations')
-    fields = {'time': t, 'positions': pos, 'velocities': vel, 'accelerations': acc}
-    for what, arr in fields.items():
-        if not np.isfinite(arr).all():
-            raise SetpointError(f'non-finite {what}')
-    if t.size > 1 and not (np.diff(t) > 0).all():
-        raise SetpointError('look-ahead times are not increasing')
     pos, vel, acc = pos[:, order], vel[:, order], acc[:, order]
-    lo, hi = np.array(limits.position_min), np.array(limits.position_max)
-    for j, name in enumerate(expected):
-        if (pos[:, j] < lo[j]).any() or (pos[:, j] > hi[j]).any():
-            raise SetpointError(f'{name} position {pos[:, j].min():.4g}..{pos[:, j].max():.4g} rad outside '
-                                f'{lo[j]:g}..{hi[j]:g} rad')
-        vmax = np.abs(vel[:, j]).max()
-        if vmax > limits.max_velocity:
-            raise SetpointError(f'{name} velocity {vmax:.4g} rad/s over the limit {limits.max_velocity:g} rad/s')
-        amax = np.abs(acc[:, j]).max()
-        if amax > limits.max_acceleration:
-            raise SetpointError(f'{name} acceleration {amax:.4g} rad/s^2 over the limit '
-                                f'{limits.max_acceleration:g} rad/s^2')
-    if t.size > 1:
-        # The bus follows the look-ahead by cubic Hermite interpolation (SetpointWindow.sample):
-        # a jump between two points with modest velocities at them would pass the checks above.
-        # Its velocity on each segment, a s^2 + b s + v0 (s in 0..1), may exceed the limit by
-        # check_continuity's 50 % at most.
-        with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
-            d = np.diff(pos, axis=0) / np.diff(t)[:, None]
-            v0, v1 = vel[:-1], vel[1:]
-            a, b = 3 * (v0 + v1) - 6 * d, 6 * d - 4 * v0 - 2 * v1
-            s = np.clip(np.nan_to_num(-b / (2 * a), nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)  # the vertex
-            peak = np.maximum(np.abs((a * s + b) * s + v0), np.abs(v1))
-        allowed = 1.5 * limits.max_velocity
-        if not (peak <= allowed).all():  # NaN from an overflow fails too
-            seg, joint = (int(i) for i in np.unravel_index(
-                int(np.argmax(np.where(np.isfinite(peak), peak, np.inf))), peak.shape))
-            raise SetpointError(f'{expected[joint]} look-ahead moves at {peak[seg, joint]:.4g} rad/s between points '
-                                f'{seg} and {seg + 1} (at most {allowed:.4g} rad/s): a jump in the look-ahead')
+    # The checks are the motor core's (native): the core applies the same ones to every window
+    # it is handed, so a window this passes is one the bus would take.
+    why = _motor_core.check_window(t, pos, vel, acc, tuple(limits.position_min), tuple(limits.position_max),
+                                   limits.max_velocity, limits.max_acceleration, list(expected))
+    if why:
+        raise SetpointError(why)
     return SetpointWindow(t=t, pos=pos, vel=vel, acc=acc)
 
 

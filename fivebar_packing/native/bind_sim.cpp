@@ -132,13 +132,8 @@ void bind_sim(py::module_& m) {
       .def_property_readonly("nmt_state", &SimDrive::nmt_state)
       .def_property_readonly("syncs", &SimDrive::syncs);
 
-  // SimBus derives from the Bus that bind_core registers; until that binding exists it stands alone.
-  const char* doc = "Simulated drives on an in-process bus: every sent frame reaches each drive at once.";
-  if (py::detail::get_type_info(typeid(fivebar::Bus))) {
-    py::class_<SimBus, fivebar::Bus> cls(m, "SimBus", doc);
-    def_bus(cls);
-  } else {
-    py::class_<SimBus> cls(m, "SimBus", doc);
-    def_bus(cls);
-  }
+  // SimBus is a Bus (registered by bind_core, which module.cpp calls first): the core runs on it.
+  py::class_<SimBus, fivebar::Bus> cls(m, "SimBus",
+                                      "Simulated drives on an in-process bus: every sent frame reaches each drive at once.");
+  def_bus(cls);
 }

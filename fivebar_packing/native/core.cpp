@@ -345,7 +345,7 @@ struct Core::Impl {
   Window* incoming = &win_b;  // taken from the mailbox
   bool has_window = false, has_incoming = false;
   uint64_t taken_gen = 0, discard_gen = 0;
-  double fresh_t = 0.0;
+  int64_t fresh_ns = 0;  // SYNC time the window in force was taken at
   double commanded_velocity[N_AXES] = {0, 0};
   bool quick_stop = false;
   bool pending = false;
@@ -363,7 +363,6 @@ struct Core::Impl {
   Walk walk[N_AXES];
 
   // ---- helpers ----
-  double period() const { return cfg.period_s; }
   double stamp_time(int64_t t_ns) const { return static_cast<double>(t_ns) * 1e-9 + cfg.wall_offset_s; }
   int tpdo_limit() const {
     return std::max(2, static_cast<int>(round_even(cfg.feedback_timeout_s / cfg.period_s)));
@@ -414,8 +413,7 @@ struct Core::Impl {
   void drop_window() {
     has_window = false;
     has_incoming = false;
-    discard_gen = taken_gen > submit_gen.load(std::memory_order_acquire) ? taken_gen
-                                                                         : submit_gen.load(std::memory_order_acquire);
+    discard_gen = std::max(taken_gen, submit_gen.load(std::memory_order_acquire));  // the mailbox's too
     snap.following_tag = 0;
   }
 
@@ -500,7 +498,7 @@ struct Core::Impl {
       return;
     }
     AxisSnapshot& a = snap.axes[i];
-    who(i, w, sizeof w);
+    if (f.len < 6 || (fc != COB_TPDO1 && fc != COB_TPDO2)) who(i, w, sizeof w);  // not for every TPDO
     if (fc == COB_TPDO1) {
       if (f.len < 6) {
         fmt(r, sizeof r, "TPDO1 0x%X from %s: %d bytes, want 6 (statusword, position)", f.id, w, f.len);
@@ -819,7 +817,7 @@ struct Core::Impl {
         return enter_fault(r);
       }
     }
-    if (snap.state == State::FOLLOWING && stamp_time(now) - fresh_t > cfg.watchdog_s) {
+    if (snap.state == State::FOLLOWING && now - fresh_ns > to_ns(cfg.watchdog_s)) {
       if (std::max(std::fabs(commanded_velocity[0]), std::fabs(commanded_velocity[1])) > MOVING_RAD_S) {
         fmt(r, sizeof r, "watchdog: no fresh setpoint within %s s", pyf(cfg.watchdog_s).s);
         enter_fault(r);
@@ -870,15 +868,15 @@ struct Core::Impl {
     has_incoming = dst->gen > discard_gen;
   }
 
-  void adopt(double t_bus) {
+  void adopt(int64_t sync_ns) {
     std::swap(window, incoming);
     has_window = true;
     has_incoming = false;
-    fresh_t = t_bus;
+    fresh_ns = sync_ns;
     snap.following_tag = window->tag;
   }
 
-  void follow(int64_t now, double t_bus) {
+  void follow(int64_t sync_ns, double t_bus) {
     char err[256];
     take_window();
     if (has_incoming) {
@@ -896,14 +894,14 @@ struct Core::Impl {
           if (nw.sample(t_bus, p, v))
             off = std::max(std::fabs(p[0] - snap.axes[0].position), std::fabs(p[1] - snap.axes[1].position));
           if (off <= cfg.rearm_tolerance) {
-            adopt(t_bus);
+            adopt(sync_ns);
             snap.waiting[0] = '\0';
             set_state(State::FOLLOWING, "following the setpoint stream");
           } else {
             fmt(snap.waiting, sizeof snap.waiting, "stream is %.4f rad from the actual position; holding", off);
           }
         } else if (check_continuity(nw, t_bus, err, sizeof err)) {
-          adopt(t_bus);
+          adopt(sync_ns);
         } else {
           refuse(err, nw.tag);
         }
@@ -933,7 +931,6 @@ struct Core::Impl {
         enter_fault(err);
       }
     }
-    (void)now;
   }
 
   // ---- the period ----
@@ -958,7 +955,7 @@ struct Core::Impl {
       if (quick_stop)
         for (AxisSnapshot& a : snap.axes) a.controlword = CW_QUICK_STOP, a.target = a.position;  // no jump after
     } else {
-      follow(now, t_bus);
+      follow(sync_ns, t_bus);
     }
     for (int i = 0; i < N_AXES; ++i) {
       const AxisSnapshot& a = snap.axes[i];

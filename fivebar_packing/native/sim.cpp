@@ -331,10 +331,7 @@ struct SimDrive::Impl {
       }
     }
     const bool drop = inj_drop_hb.load(std::memory_order_relaxed);
-    if (drop != hb_dropped) {
-      hb_dropped = drop;
-      if (!drop) schedule_heartbeat(t_ns);  // producing again from now
-    }
+    hb_dropped = drop;  // the producer's schedule runs on while dropped: it resumes on its grid
   }
 
   void schedule_heartbeat(int64_t from_ns) {
