@@ -41,7 +41,8 @@ import can
 import canopen
 import numpy as np
 
-from .. import _motor_core as mc
+import fivebar_packing._motor_core as mc
+
 from ..core.cia402 import MODE_CSP
 from ..core.drive import JointCalibration, JointLimits, SetpointWindow, interpolation_period
 from .sim_od import od_entries
@@ -51,6 +52,7 @@ LOOP_PRIORITY = 20  # SCHED_FIFO priority of the core's loop thread
 MASTER_NODE_ID = 127  # this master's heartbeat id (0x77F), which the drives consume (0x1016)
 ABORT_QUICK_STOP = 3  # 0x6007 abort connection option code: quick stop on a communication error
 LOG_DRAIN_S = 0.05
+SIM_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'silence_sdo', 'set_lag')
 
 
 class BridgeState(StrEnum):
@@ -126,6 +128,14 @@ class BridgeConfig:
         return tuple(j.name for j in self.joints)
 
 
+def sim_bus(cfg: BridgeConfig, sim: SimSpec, node_ids: tuple[int, ...] | None = None) -> Any:
+    """The simulated drives of `cfg`'s joints (or only those with `node_ids`) on the core's bus."""
+    od = od_entries(cfg.eds)
+    return mc.SimBus([dict(node_id=j.node_id, lag_s=sim.lag_s, initial_counts=j.to_counts(q0), od=od)
+                      for j, q0 in zip(cfg.joints, sim.initial_rad, strict=True)
+                      if node_ids is None or j.node_id in node_ids])
+
+
 def core_config(cfg: BridgeConfig, wall_offset_s: float) -> Any:
     """The core's settings from a BridgeConfig."""
     c = mc.Config()
@@ -160,7 +170,9 @@ class SteppedClock:
         return self.now_ns * 1e-9
 
 
-def _message(t_ns: int, can_id: int, flags: int, data: bytes, wall_offset: float, channel: str) -> can.Message:
+def _message(frame: tuple[int, int, int, bytes], wall_offset: float, channel: str) -> can.Message:
+    """A frame of the core's (t_ns, id, flags, data) as python-can's Message, in wall-clock time."""
+    t_ns, can_id, flags, data = frame
     return can.Message(timestamp=t_ns * 1e-9 + wall_offset, arbitration_id=can_id, data=data,
                        is_extended_id=bool(flags & mc.FLAG_EXTENDED), is_error_frame=bool(flags & mc.FLAG_ERROR),
                        is_remote_frame=bool(flags & mc.FLAG_RTR), is_rx=not flags & mc.FLAG_TX, channel=channel)
@@ -188,7 +200,7 @@ class CoreBus(can.BusABC):
             self._dispatch()
 
     def take(self) -> list[can.Message]:
-        return [_message(*f, self._wall_offset, self.channel) for f in self._core.recv_frames()]
+        return [_message(f, self._wall_offset, self.channel) for f in self._core.recv_frames()]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if not self._pending:
@@ -211,7 +223,7 @@ class _FrameLog:
 
     def write(self, frames: list[tuple[int, int, int, bytes]], lost: int) -> None:
         for f in frames:
-            self._writer.on_message_received(_message(*f, self._wall_offset, self._channel))
+            self._writer.on_message_received(_message(f, self._wall_offset, self._channel))
         if lost > self._lost:
             text = f'fivebar motor core: {lost - self._lost} frames lost from this log (ring full)'
             self._lost = lost
@@ -230,15 +242,17 @@ class CanBridge:
     """Drives two CiA 402 drives in CSP from setpoint windows, through the native core."""
 
     def __init__(self, cfg: BridgeConfig, sim: SimSpec | None = None, clock: SteppedClock | None = None,
-                 on_state: Callable[[BridgeState, str], None] | None = None):
+                 on_state: Callable[[BridgeState, str], None] | None = None, bus: Any = None):
+        """sim: simulated drives on the core's own bus; clock: no loop thread, `step()` runs the
+        periods; bus: a bus of the core's made elsewhere (a test's SimBus or ScriptedBus)."""
         self.cfg = cfg
         self.clock = clock
         self.on_state = on_state
         self.sim_spec = sim
-        if sim is not None:
-            od = od_entries(cfg.eds)
-            self.bus = mc.SimBus([dict(node_id=j.node_id, lag_s=sim.lag_s, initial_counts=j.to_counts(q0), od=od)
-                                  for j, q0 in zip(cfg.joints, sim.initial_rad, strict=True)])
+        if bus is not None:
+            self.bus = bus
+        elif sim is not None:
+            self.bus = sim_bus(cfg, sim)
         elif cfg.interface == 'socketcan':
             try:
                 self.bus = mc.SocketCanBus(cfg.channel)
@@ -261,6 +275,7 @@ class CanBridge:
         self._log_thread: threading.Thread | None = None
         self._log_stop = threading.Event()
         self._network: canopen.Network | None = None
+        self._core_bus: CoreBus | None = None
         self._nodes: list[canopen.RemoteNode] = []
         self._booted = [threading.Event() for _ in self.cfg.joints]
 
@@ -282,10 +297,10 @@ class CanBridge:
         """Stepped clock: the core's frames for Python to canopen's listeners, on this thread."""
         assert self.clock is not None
         self.core.flush(self.clock.now_ns)
-        net = self._network
-        if net is None:
+        net, bus = self._network, self._core_bus
+        if net is None or bus is None:
             return
-        for msg in net.bus.take():
+        for msg in bus.take():
             for listener in net.listeners:
                 listener.on_message_received(msg)
         self._poll_state()
@@ -334,7 +349,8 @@ class CanBridge:
 
     def _connect(self) -> None:
         cfg = self.cfg
-        bus = CoreBus(self.core, cfg.channel, self.wall_offset, self._dispatch if self.clock is not None else None)
+        self._core_bus = bus = CoreBus(self.core, cfg.channel, self.wall_offset,
+                                       self._dispatch if self.clock is not None else None)
         self._network = net = canopen.Network(bus)
         if self.clock is None:
             net.connect()  # canopen's notifier thread reads CoreBus (it waits with the GIL released)
@@ -347,11 +363,17 @@ class CanBridge:
             node = net.add_node(cal.node_id, str(cfg.eds))
             node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
             node.sdo.MAX_RETRIES = 1  # one try: the step's error should come after sdo_timeout_s
-            booted = self._booted[i]
-            node.nmt.add_heartbeat_callback(lambda state, booted=booted: booted.set() if state == 0 else None)
+            node.nmt.add_heartbeat_callback(self._on_heartbeat(self._booted[i]))
             self._nodes.append(node)
         if self.loop is not None:
             self.loop.start()
+
+    @staticmethod
+    def _on_heartbeat(booted: threading.Event) -> Callable[[int], None]:
+        def cb(state: int) -> None:
+            if state == 0:  # the boot-up message
+                booted.set()
+        return cb
 
     def _step(self, i: int, step: str, fn: Callable[[], Any]) -> Any:
         cal = self.cfg.joints[i]
@@ -459,7 +481,7 @@ class CanBridge:
     def sim(self, joint: str, method: str, *args: Any) -> tuple[bool, str]:
         """A fault injection on a simulated drive (set_fault, drop_heartbeat, delay_tpdo,
         silence_tpdo, set_lag), or on the bus (error_frame, fail_sends)."""
-        if self.sim_spec is None:
+        if not isinstance(self.bus, mc.SimBus):
             return False, 'no simulated drives'
         if method == 'error_frame':
             self.bus.inject_error_frame()
@@ -468,7 +490,7 @@ class CanBridge:
             self.bus.fail_sends(*args)
             return True, f'fail_sends{tuple(args)}'
         cal = next((j for j in self.cfg.joints if j.name == joint), None)
-        if cal is None or method not in ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'set_lag'):
+        if cal is None or method not in SIM_INJECTIONS:
             return False, f'no fault injection {method} on {joint}'
         getattr(self.bus.drive(cal.node_id), method)(*args)
         return True, f'{joint}: {method}{tuple(args)}'
@@ -558,7 +580,7 @@ class CanBridge:
                 self._network.disconnect()
             except (can.CanError, RuntimeError):
                 pass
-            self._network = None
+            self._network = self._core_bus = None
         if self.loop is not None:
             self.loop.stop()
         self._log_stop.set()

@@ -15,7 +15,8 @@ import can
 import numpy as np
 
 from ..core.drive import frame_bits
-from .bridge import SYNC_COB
+
+SYNC_COB = 0x080  # CiA 301
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import _motor_core
+import fivebar_packing._motor_core as _motor_core
 
 INT32_SPAN = 1 << 32
 

@@ -125,6 +125,7 @@ void bind_sim(py::module_& m) {
       .def("set_lag", &SimDrive::set_lag, py::arg("seconds"))
       .def("delay_tpdo", &SimDrive::delay_tpdo, py::arg("seconds"))
       .def("silence_tpdo", &SimDrive::silence_tpdo, py::arg("on"))
+      .def("silence_sdo", &SimDrive::silence_sdo, py::arg("on"))
       .def_property_readonly("node_id", &SimDrive::node_id)
       .def_property_readonly("position_counts", &SimDrive::position_counts)
       .def_property_readonly("velocity_counts", &SimDrive::velocity_counts)

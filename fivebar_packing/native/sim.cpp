@@ -282,7 +282,7 @@ struct SimDrive::Impl {
 
   // injections
   MpscRing<FaultCmd, 64> faults;
-  std::atomic<bool> inj_drop_hb{false}, inj_silent{false};
+  std::atomic<bool> inj_drop_hb{false}, inj_silent{false}, inj_sdo_silent{false};
   std::atomic<double> inj_lag{0.004}, inj_delay{0.0};
 
   // read-outs
@@ -576,7 +576,7 @@ struct SimDrive::Impl {
       } else if (id == COB_SYNC) {
         if (nmt == 5) on_sync(t_ns, out);
       } else if (id == COB_SDO_RX + static_cast<uint32_t>(node_id)) {
-        if (nmt != 4) on_sdo(f, t_ns, out);
+        if (nmt != 4 && !inj_sdo_silent.load(std::memory_order_relaxed)) on_sdo(f, t_ns, out);
       } else if (cons_time_ns > 0 && id == COB_HEARTBEAT + static_cast<uint32_t>(cons_node)) {
         cons_heard = true;
         cons_last_ns = t_ns;
@@ -638,6 +638,7 @@ void SimDrive::drop_heartbeat(bool on) { impl_->inj_drop_hb.store(on); }
 void SimDrive::set_lag(double seconds) { impl_->inj_lag.store(std::isfinite(seconds) ? std::max(1e-4, seconds) : 1e-4); }
 void SimDrive::delay_tpdo(double seconds) { impl_->inj_delay.store(std::isfinite(seconds) ? std::max(0.0, seconds) : 0.0); }
 void SimDrive::silence_tpdo(bool on) { impl_->inj_silent.store(on); }
+void SimDrive::silence_sdo(bool on) { impl_->inj_sdo_silent.store(on); }
 
 int SimDrive::node_id() const { return impl_->node_id; }
 double SimDrive::position_counts() const { return impl_->out_pos.load(std::memory_order_relaxed); }

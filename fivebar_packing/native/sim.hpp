@@ -78,6 +78,7 @@ class SimDrive {
   void set_lag(double seconds);       // >= 1e-4
   void delay_tpdo(double seconds);    // TPDOs leave this long after the SYNC
   void silence_tpdo(bool on);
+  void silence_sdo(bool on);         // the SDO server stops answering
 
   // ---- read-outs (any thread) ----
   int node_id() const;

@@ -50,9 +50,9 @@ from ..canbus.bridge import BridgeConfig, BridgeState, BringUpError, CanBridge, 
 from ..core.drive import JointCalibration, JointLimits, SetpointError
 from ..core.motion import JOINTS
 from ..core.paths import shipped_config
-from ..ros import params as prm
-from ..ros.convert import diagnostic_status, joint_state_msg, peek_stamp, raw_to_window
 from ..realtime import realtime_priority
+from ..ros import params as prm
+from ..ros.convert import diagnostic_status, joint_state_msg, raw_to_window
 from ..ros.spin import PolledCallbackGroup, run_node
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
