@@ -254,12 +254,10 @@ class CanBridge:
         elif sim is not None:
             self.bus = sim_bus(cfg, sim)
         elif cfg.interface == 'socketcan':
-            try:
-                self.bus = mc.SocketCanBus(cfg.channel)
-            except ValueError as exc:
-                raise BringUpError(str(exc)) from None
+            self.bus = mc.SocketCanBus(cfg.channel)  # opened by the bring-up
         else:
-            raise ValueError(f"interface {cfg.interface!r}: 'socketcan' for a real cell, or simulated drives")
+            raise ValueError(f"interface {cfg.interface!r} with no simulated drives: 'virtual' is the simulated "
+                             "drives' bus (simulate: true); a real cell needs interface: socketcan")
         self.wall_offset = 0.0 if clock is not None else time.time() - time.monotonic()
         self._new_core()
         self.state = BridgeState.INIT
@@ -349,6 +347,11 @@ class CanBridge:
 
     def _connect(self) -> None:
         cfg = self.cfg
+        if isinstance(self.bus, mc.SocketCanBus):
+            try:
+                self.bus.open()
+            except ValueError as exc:
+                raise BringUpError(f'bring-up failed: {exc}') from None
         self._core_bus = bus = CoreBus(self.core, cfg.channel, self.wall_offset,
                                        self._dispatch if self.clock is not None else None)
         self._network = net = canopen.Network(bus)
@@ -583,6 +586,8 @@ class CanBridge:
             self._network = self._core_bus = None
         if self.loop is not None:
             self.loop.stop()
+        if isinstance(self.bus, mc.SocketCanBus):
+            self.bus.close()
         self._log_stop.set()
         if self._log_thread is not None:
             self._log_thread.join(2.0)

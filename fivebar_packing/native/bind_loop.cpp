@@ -12,14 +12,18 @@ using namespace fivebar;
 
 void bind_loop(py::module_& m) {
   py::class_<SocketCanBus, Bus>(m, "SocketCanBus", "A SocketCAN raw socket on an interface such as can0.")
-      .def(py::init([](const std::string& ifname) {
-             try {
-               return new SocketCanBus(ifname);
-             } catch (const std::runtime_error& e) {
-               throw py::value_error(e.what());
-             }
-           }),
-           py::arg("channel"));
+      .def(py::init<const std::string&>(), py::arg("channel"))
+      .def(
+          "open",
+          [](SocketCanBus& bus) {
+            try {
+              bus.open();
+            } catch (const std::runtime_error& e) {
+              throw py::value_error(e.what());
+            }
+          },
+          "Open and bind the raw socket (ValueError naming the interface and the reason).")
+      .def("close", &SocketCanBus::close);
 
   py::class_<Loop>(m, "Loop", "The thread that steps the core once a period on absolute deadlines.")
       .def(py::init<Core&, double, int>(), py::arg("core"), py::arg("period_s"), py::arg("priority") = 20,

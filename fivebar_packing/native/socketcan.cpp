@@ -15,7 +15,18 @@
 
 namespace fivebar {
 
-SocketCanBus::SocketCanBus(const std::string& ifname) {
+SocketCanBus::SocketCanBus(const std::string& ifname) : ifname_(ifname) {
+  std::snprintf(error_, sizeof error_, "SocketCAN %s is not open", ifname.c_str());
+}
+
+void SocketCanBus::close() {
+  if (fd_ >= 0) ::close(fd_);
+  fd_ = -1;
+}
+
+void SocketCanBus::open() {
+  close();
+  const std::string& ifname = ifname_;
   auto fail = [&](const char* what) {
     const std::string text = "SocketCAN " + ifname + ": " + what + ": " + std::strerror(errno);
     if (fd_ >= 0) ::close(fd_);
@@ -37,13 +48,13 @@ SocketCanBus::SocketCanBus(const std::string& ifname) {
   addr.can_ifindex = static_cast<int>(index);
   if (bind(fd_, reinterpret_cast<sockaddr*>(&addr), sizeof addr) < 0) fail("bind");
   if (fcntl(fd_, F_SETFL, fcntl(fd_, F_GETFL) | O_NONBLOCK) < 0) fail("non-blocking");
+  error_[0] = '\0';
 }
 
-SocketCanBus::~SocketCanBus() {
-  if (fd_ >= 0) ::close(fd_);
-}
+SocketCanBus::~SocketCanBus() { close(); }
 
 bool SocketCanBus::recv(Frame& f) {
+  if (fd_ < 0) return false;
   can_frame cf{};
   const ssize_t n = ::read(fd_, &cf, sizeof cf);
   if (n != static_cast<ssize_t>(sizeof cf)) return false;  // EAGAIN: nothing waiting
@@ -64,6 +75,7 @@ bool SocketCanBus::recv(Frame& f) {
 }
 
 bool SocketCanBus::send(const Frame& f) {
+  if (fd_ < 0) return false;  // error_ says it is not open
   can_frame cf{};
   cf.can_id = (f.flags & FLAG_EXTENDED) ? (f.id & CAN_EFF_MASK) | CAN_EFF_FLAG : f.id & CAN_SFF_MASK;
   if (f.flags & FLAG_RTR) cf.can_id |= CAN_RTR_FLAG;

@@ -11,7 +11,9 @@ namespace fivebar {
 
 class SocketCanBus : public Bus {
  public:
-  explicit SocketCanBus(const std::string& ifname);  // std::runtime_error naming the interface and errno
+  explicit SocketCanBus(const std::string& ifname);  // not open yet: bring-up opens it
+  void open();  // std::runtime_error naming the interface and errno; again after a failure or close
+  void close();
   ~SocketCanBus() override;
   SocketCanBus(const SocketCanBus&) = delete;
   SocketCanBus& operator=(const SocketCanBus&) = delete;
@@ -21,6 +23,7 @@ class SocketCanBus : public Bus {
   const char* error() const override { return error_; }
 
  private:
+  std::string ifname_;
   int fd_ = -1;
   char error_[128] = "";
 };

@@ -32,7 +32,10 @@ Topics (relative; /fivebar by default):
 Services: trajectory/start, trajectory/stop, trajectory/resume (std_srvs/Trigger).
 
 The stream runs on its own thread with a monotonic deadline clock, not a ROS timer, so that
-executor load does not reach the setpoint timing.
+executor load does not reach the setpoint timing. The thread only waits for each deadline and calls
+`step()`, which does the work of one period (advance the sequencer, publish the pre-serialised
+setpoint message and any cycle events); the clock is injectable (`clock=`, `stream_thread=False`),
+so a test drives the node's sequencing in simulated time by calling `step()` itself.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +55,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 from std_srvs.srv import Trigger
@@ -130,7 +135,13 @@ class _Batch:
 
 
 class TrajectoryNode(Node):
-    def __init__(self, **kwargs: Any):
+    """clock: the monotonic clock in s that the stream's deadlines, the feedback's freshness and
+    the bridge's take-up are read from (time.monotonic by default). stream_thread=False starts
+    no stream thread: whoever made the node calls step() once a period (a test, in simulated
+    time)."""
+
+    def __init__(self, *, clock: Callable[[], float] | None = None, stream_thread: bool = True, **kwargs: Any):
+        self._mono: Callable[[], float] = clock or time.monotonic
         super().__init__('trajectory_node', namespace='fivebar', **kwargs)
         prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'setpoint rate, Hz', read_only=True)
         prm.float_param(self, 'lookahead_s', 0.02, 0.0, 0.5, 'look-ahead carried in each message, s')
@@ -164,8 +175,18 @@ class TrajectoryNode(Node):
         self._encoder: SetpointsCdr | None = None  # the stream thread's
         # One clock for setpoints and stamps: the monotonic deadline clock, mapped once to ROS
         # time, so header.stamp is exactly the time the setpoint was computed for.
-        self._t0 = time.monotonic()
+        self._t0 = self._mono()
         self._ros_t0_ns = self.get_clock().now().nanoseconds
+        # The stream's own state: period n of the stream clock is at t = base + n * period (the
+        # float the batch computes for it); step() advances n by one.
+        self._period = 1.0 / self.params.motor_rate_hz
+        self._base, self._n = self.now_s(), 0
+        self._batch: _Batch | None = None
+        # cycle_event and suction messages serialised ahead: the stream thread publishes bytes
+        self._event_cdr: dict[str, bytes] = {}
+        for ev in ('pick:P', 'place:M', 'place:N'):
+            self._event_cdr[ev] = serialize_message(String(data=ev))
+        self._suction_cdr = {v: serialize_message(Bool(data=v)) for v in (False, True)}
 
         self.traj_pub = self.create_publisher(JointTrajectory, 'joint_trajectory', STREAM_QOS)
         self.event_pub = self.create_publisher(String, 'cycle_event', 10)
@@ -191,7 +212,8 @@ class TrajectoryNode(Node):
         self.create_timer(0.2, self._publish_state, callback_group=MutuallyExclusiveCallbackGroup())
         self._running = True
         self._thread = threading.Thread(target=self._stream, name='setpoint-stream', daemon=True)
-        self._thread.start()
+        if stream_thread:
+            self._thread.start()
 
     # -- parameters ---------------------------------------------------------------------------
     def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
@@ -221,7 +243,7 @@ class TrajectoryNode(Node):
 
     # -- inputs -------------------------------------------------------------------------------
     def now_s(self) -> float:
-        return time.monotonic() - self._t0
+        return self._mono() - self._t0
 
     def _command_time(self) -> float:
         """When a start/stop/resume takes effect: at the newest setpoint already streamed.
@@ -241,6 +263,9 @@ class TrajectoryNode(Node):
                 pending = self.seq.pending
                 start = self.params.auto_start and self.seq.phase == Phase.IDLE
             self._profile_pos = profile.pos
+            for ev in profile.events:
+                if ev.name not in self._event_cdr:
+                    self._event_cdr[ev.name] = serialize_message(String(data=ev.name))
             self._rebuild_scene()
             self.get_logger().info(
                 f'crank profile of {profile.cycle_s:.2f} s ({profile.t.size} points) '
@@ -259,7 +284,7 @@ class TrajectoryNode(Node):
             return
         if np.isfinite(pos).all() and np.isfinite(vel).all():
             self._feedback = (pos, vel)
-            self._feedback_at = time.monotonic()
+            self._feedback_at = self._mono()
 
     # -- the view (/fivebar/markers) ----------------------------------------------------------
     def _on_mechanism(self, msg: String) -> None:
@@ -297,7 +322,7 @@ class TrajectoryNode(Node):
         scene = self._scene
         if scene is None:
             return
-        fresh = self._feedback is not None and time.monotonic() - self._feedback_at < FEEDBACK_FRESH_S
+        fresh = self._feedback is not None and self._mono() - self._feedback_at < FEEDBACK_FRESH_S
         with self._lock:
             theta = self._feedback[0] if fresh and self._feedback is not None else \
                 self.seq.setpoint(self._command_time()).pos
@@ -305,7 +330,7 @@ class TrajectoryNode(Node):
         # The static markers (hundreds of points) go out once a second and with each new scene,
         # the moving ones every time: rclpy converts a message to C holding the GIL, and a whole
         # scene at 25 Hz was seen taking 15 % of this process and delaying the setpoint stream.
-        now = time.monotonic()
+        now = self._mono()
         static: list[Any] = []
         if scene is not self._static_sent or now - self._static_sent_at >= STATIC_MARKERS_PERIOD_S:
             static, self._static_sent, self._static_sent_at = self._static_markers, scene, now
@@ -321,7 +346,7 @@ class TrajectoryNode(Node):
             self.get_logger().warning(f'unreadable can_bridge/state: {msg.data!r}')
             return
         with self._lock:
-            self._bridge_ready_since = time.monotonic() if state == 'ready' else None
+            self._bridge_ready_since = self._mono() if state == 'ready' else None
             if state == 'following':
                 self._take_up_hold = START_HOLD_S
             t = self._command_time()
@@ -391,7 +416,7 @@ class TrajectoryNode(Node):
         fed-back position, through the hold, rather than wait on for ever. Lock held."""
         since = self._bridge_ready_since
         fb = self._feedback
-        if since is None or fb is None or time.monotonic() - since < BRIDGE_TAKE_UP_S:
+        if since is None or fb is None or self._mono() - since < BRIDGE_TAKE_UP_S:
             return
         if self.seq.phase not in (Phase.STARTING, Phase.CYCLING):
             return
@@ -400,48 +425,62 @@ class TrajectoryNode(Node):
         self._take_up_hold = min(2.0 * self._take_up_hold, MAX_START_HOLD_S)
         self.seq.hold_at(t, fb[0])
         self.seq.start(t + self._take_up_hold, fb[0], np.zeros(2))
-        self._bridge_ready_since = time.monotonic()
+        self._bridge_ready_since = self._mono()
         self.get_logger().warning('the CAN bridge has not taken up the stream; restarting from the fed-back position '
                                   f'with a {self._take_up_hold:.1f} s hold')
 
     # -- the stream -----------------------------------------------------------------------------
     def _stream(self) -> None:
+        """The stream thread: wait for each period's deadline on the clock, then step()."""
         if not realtime_priority(STREAM_PRIORITY):
             self.get_logger().info('setpoint stream on ordinary scheduling (SCHED_FIFO needs CAP_SYS_NICE)')
-        period = 1.0 / self.params.motor_rate_hz
-        batch: _Batch | None = None
-        # t = base + n * period: the float the batch computes for period n
-        base, n = time.monotonic() - self._t0, 0
+        period = self._period
+        self.resync()
         while self._running and rclpy.ok(context=self.context):
-            n += 1
-            t = base + n * period
-            delay = t - (time.monotonic() - self._t0)
+            delay = self._base + (self._n + 1) * period - self.now_s()
             if delay > 0:
                 time.sleep(delay)
             elif delay < -5 * period:
-                base, n = time.monotonic() - self._t0, 0  # fell far behind: resynchronise rather than burst
-                t = base
-            batch = self._tick(t, period, batch, base, n)
+                self.resync()  # fell far behind: resynchronise rather than burst
+            self.step()
 
-    def _tick(self, t: float, period: float, batch: _Batch | None, base: float, n: int) -> _Batch:
-        """Publish the setpoint for time t (s on the deadline clock) and its look-ahead, from the
-        batch computed ahead while it holds (same plan, same parameters, t in it); returns it."""
+    def resync(self, t: float | None = None) -> None:
+        """The next step() streams the setpoint for t (default: now on the clock) and goes on a
+        period at a time from there."""
+        self._base, self._n = (self.now_s() if t is None else t), -1
+
+    @property
+    def stream_time(self) -> float:
+        """The time (s on the clock, since the node started) of the last setpoint streamed."""
+        return self._base + self._n * self._period
+
+    def step(self) -> list[str]:
+        """The work of one period: advance the sequencer to the next period's time, publish its
+        setpoint message (from the batch computed ahead while it holds: same plan, same
+        parameters) and the cycle events passed, with the suction state. Returns those events.
+        No rclpy message conversion: everything published is bytes serialised ahead."""
+        self._n += 1
+        base, n, period = self._base, self._n, self._period
+        t = base + n * period
+        batch = self._batch
         with self._lock:
             events = self.seq.advance(t)
             i = -1 if batch is None else batch.index(base, n, self.seq.revision, self.params)
             if i < 0 or batch is None:
                 batch, i = self._compute_batch(period, base, n), 0
+        self._batch = batch
         try:
             self.traj_pub.publish(batch.raw[i].tobytes())
             for ev in events:
                 self._carrying = ev.startswith('pick')
-                self.event_pub.publish(String(data=ev))
-                self.suction_pub.publish(Bool(data=self._carrying))
+                raw = self._event_cdr.get(ev)
+                self.event_pub.publish(raw if raw is not None else String(data=ev))
+                self.suction_pub.publish(self._suction_cdr[self._carrying])
         except Exception as exc:  # a context shut down under the thread
             if self._running:
                 self.get_logger().error(f'setpoint stream: {exc}')
             self._running = False
-        return batch
+        return events
 
     def _compute_batch(self, period: float, base: float, n: int) -> _Batch:
         """The messages of the BATCH_S from period n on, in one vectorised pass (lock held)."""
