@@ -41,7 +41,24 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(200 + os.getpid() % 30))
 
 from fivebar_packing import _motor_core  # noqa: E402
 from fivebar_packing.canbus.logstats import bus_timing, read_log  # noqa: E402
-from fivebar_packing.cli.probe import CellProbe, tree_usage  # noqa: E402
+from fivebar_packing.cli.probe import CellProbe, process_tree, tree_usage  # noqa: E402
+
+
+def per_process_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds so far of each process of the tree, by name (the node's module, or the command)."""
+    out: dict[str, float] = {}
+    for p in process_tree(pid):
+        try:
+            fields = Path(f'/proc/{p}/stat').read_text().rsplit(')', 1)[1].split()
+            cmd = Path(f'/proc/{p}/cmdline').read_bytes().split(b'\0')
+        except (OSError, IndexError):
+            continue
+        name = next((c.decode().rsplit('.', 1)[-1] for c in cmd if c.startswith(b'fivebar_packing.nodes.')),
+                    Path(cmd[0].decode() if cmd and cmd[0] else str(p)).name)
+        if b'packing_cell' in b' '.join(cmd[:2]):
+            name = 'packing_cell'
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    return out
 
 
 def _mode(values: list[int]) -> int | None:
@@ -62,6 +79,7 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
         probe.wait(lambda r: r.events, 90.0, f'{rate} Hz: first cycle event')
         time.sleep(2.0)
         cpu0, rss0 = tree_usage(cell.pid)
+        procs0 = per_process_cpu(cell.pid)
         bus0 = probe.bus_values()
         floor: list = []
         floor_thread = threading.Thread(target=lambda: floor.append(
@@ -74,6 +92,7 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
             rss.append((time.monotonic() - t0, tree_usage(cell.pid)[1]))
         t1, w1 = time.monotonic(), time.time()
         cpu1, _ = tree_usage(cell.pid)
+        procs1 = per_process_cpu(cell.pid)
         floor_thread.join(duration + 10.0)
         bus1 = probe.bus_values()
         stream = probe.stream_stats(t0, t1, 1.0 / rate)
@@ -100,6 +119,8 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
                missed_syncs_loop=int(bus1.get('missed_syncs', 0)) - int(bus0.get('missed_syncs', 0)),
                late_syncs_loop=int(bus1.get('late_syncs', 0)) - int(bus0.get('late_syncs', 0)),
                realtime=bus1.get('realtime', ''), cpu_percent=100.0 * (cpu1 - cpu0) / (t1 - t0),
+               cpu_percent_by_process={n: round(100.0 * (c - procs0.get(n, 0.0)) / (t1 - t0), 1)
+                                       for n, c in procs1.items()},
                rss_start_mb=rss[0][1] / 2**20, rss_end_mb=rss[-1][1] / 2**20,
                pick_place_events=len(events), bridge_faults=[f.get('reason', '') for f in faults],
                exit_code=cell.returncode, floor=floor_stats(floor[0] if floor else [], 1.0 / rate))

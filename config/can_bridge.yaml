@@ -1,13 +1,13 @@
 # Parameters of can_bridge_node (ros2 run fivebar_packing can_bridge_node --ros-args --params-file ...).
 # Units: rad, rad/s, rad/s^2, s, Hz; write doubles with a decimal point (ROS types are strict).
-# Simulation (default here): simulated CiA 402 drives on python-can's virtual bus, in the CAN loop's process.
+# Simulation (default here): simulated CiA 402 drives on the motor core's own in-process bus.
 # Real cell: simulate: false, interface: socketcan, channel: can0 (1 Mbit/s), and the calibration.
 /**/can_bridge_node:
   ros__parameters:
-    interface: virtual        # python-can interface: virtual | socketcan
-    channel: can0             # socketcan device; for virtual, the in-process channel name
+    interface: virtual        # virtual (the simulated drives) | socketcan (a real cell)
+    channel: can0             # socketcan device; for virtual only the name in the CAN log
     bitrate: 1000000          # bit/s
-    simulate: true            # start the simulated drives (only with interface: virtual)
+    simulate: true            # the simulated drives on the motor core's own bus (interface: virtual)
     motor_rate_hz: 500        # SYNC rate = trajectory_node's motor_rate_hz
     crank_ab:                 # theta1, crank AB
       node_id: 1

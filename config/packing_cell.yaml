@@ -34,10 +34,10 @@
     markers_frame: fivebar   # the markers' frame_id: the paper's XOY frame in m (mm / 1000)
 /**/can_bridge_node:
   ros__parameters:
-    interface: virtual        # python-can interface: virtual | socketcan
-    channel: can0             # socketcan device; for virtual, the in-process channel name
+    interface: virtual        # virtual (the simulated drives) | socketcan (a real cell)
+    channel: can0             # socketcan device; for virtual only the name in the CAN log
     bitrate: 1000000          # bit/s
-    simulate: true            # start the simulated drives (only with interface: virtual)
+    simulate: true            # the simulated drives on the motor core's own bus (interface: virtual)
     motor_rate_hz: 500        # SYNC rate = trajectory_node's motor_rate_hz
     crank_ab:                 # theta1, crank AB
       node_id: 1

@@ -7,3 +7,49 @@ import os
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
 os.environ.setdefault('MPLBACKEND', 'Agg')
+
+from collections.abc import Iterator
+
+import pytest
+
+_SLOW_RUN: dict[str, float] = {}  # node id -> seconds (set-up, call and teardown)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    outcome = yield
+    if item.get_closest_marker('slow') is not None:
+        report = outcome.get_result()
+        _SLOW_RUN[item.nodeid] = _SLOW_RUN.get(item.nodeid, 0.0) + report.duration
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """One line at the end: which slow tests ran, and how long each took."""
+    if _SLOW_RUN:
+        ran = ', '.join(f'{name} {s:.0f} s' for name, s in _SLOW_RUN.items())
+        line = f'slow tests run ({len(_SLOW_RUN)}, {sum(_SLOW_RUN.values()):.0f} s): {ran}'
+    else:
+        line = 'slow tests run: none'
+    terminalreporter.write_line(line)
+
+
+@pytest.fixture(scope='module', autouse=True)
+def _no_process_outlives_its_module() -> Iterator[None]:
+    """After a module's tests and fixtures: any process this one started (and its children) that
+    is still running is killed, and named on stderr, so that no node left behind by a failed or
+    timed-out test slows the tests after it."""
+    from .rclpy_harness import kill_tree, process_tree
+
+    before = set(process_tree(os.getpid()))
+    yield
+    left = [p for p in process_tree(os.getpid()) if p not in before]
+    killed = kill_tree(reversed(left))
+    if killed:
+        import sys
+
+        print(f'\nconftest: killed {len(killed)} process(es) left running by the module: {killed}', file=sys.stderr)
+        for p in killed:
+            try:
+                os.waitpid(p, os.WNOHANG)
+            except ChildProcessError:
+                pass

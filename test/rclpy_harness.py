@@ -24,11 +24,22 @@ class Harness:
     def __init__(self) -> None:
         self.context = Context()
         rclpy.init(context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.nodes: list[Node] = []
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
+        self._closed = False
+        try:
+            self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+            self._thread = threading.Thread(target=self._spin, daemon=True)
+            self._thread.start()
+        except BaseException:
+            rclpy.try_shutdown(context=self.context)
+            raise
+
+    def __enter__(self) -> Harness:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _spin(self) -> None:
         while self.context.ok() and not self._stop.is_set():
@@ -53,25 +64,36 @@ class Harness:
 
     def call(self, node: Node, srv_type: Any, name: str, request: Any = None, timeout: float = 120.0) -> Any:
         client = node.create_client(srv_type, name)
-        assert client.wait_for_service(timeout_sec=10.0), f'service {name} not available'
+        assert client.wait_for_service(timeout_sec=60.0), f'service {name} not available'
         future = client.call_async(request if request is not None else srv_type.Request())
         wait_for(future.done, timeout, f'no answer from {name}')
         return future.result()
 
     def call_async(self, node: Node, srv_type: Any, name: str) -> Any:
         client = node.create_client(srv_type, name)
-        assert client.wait_for_service(timeout_sec=10.0), f'service {name} not available'
+        assert client.wait_for_service(timeout_sec=60.0), f'service {name} not available'
         return client.call_async(srv_type.Request())
 
     def close(self) -> None:
-        # the spinning thread ends first: a node destroyed while it builds a wait set raises there
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self.executor.shutdown(timeout_sec=5.0)  # callbacks still running in its pool finish
-        for n in reversed(self.nodes):
-            self.executor.remove_node(n)
-            n.destroy_node()
-        rclpy.shutdown(context=self.context)
+        """Stop spinning, destroy every node (their threads end with them) and shut the context
+        down; each step even when one before it raised, and a second call does nothing."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            # the spinning thread ends first: a node destroyed while it builds a wait set raises there
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+            self.executor.shutdown(timeout_sec=5.0)  # callbacks still running in its pool finish
+        finally:
+            try:
+                for n in reversed(self.nodes):
+                    try:
+                        self.executor.remove_node(n)
+                    finally:
+                        n.destroy_node()
+            finally:
+                rclpy.try_shutdown(context=self.context)
 
 
 def wait_for(cond: Callable[[], Any], timeout: float, what: str) -> Any:
@@ -92,13 +114,15 @@ def outside_client(domain_id: str, name: str = 'outside_client') -> Iterator[tup
     ctx = Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node(name, context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
     try:
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
         yield node, ex
     finally:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
+        try:
+            node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=ctx)
         if old is None:
             os.environ.pop('ROS_DOMAIN_ID', None)
         else:
@@ -115,15 +139,87 @@ def spin_for(ex: SingleThreadedExecutor, seconds: float, cond: Callable[[], Any]
     return bool(cond()) if cond is not None else True
 
 
+def process_tree(pid: int) -> list[int]:
+    """pid and every process below it (from /proc), parents before children."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir('/proc'):
+        if entry.isdigit():
+            try:
+                with open(f'/proc/{entry}/stat') as f:
+                    ppid = int(f.read().rsplit(')', 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop(0)
+        out.append(p)
+        todo.extend(children.get(p, []))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except (OSError, IndexError):
+        return False
+
+
+def kill_tree(pids: Iterable[int]) -> list[int]:
+    """SIGKILL (after SIGCONT) each of pids still alive; returns those it had to kill."""
+    killed = []
+    for pid in pids:
+        if _alive(pid):
+            for sig in (signal.SIGCONT, signal.SIGKILL):
+                try:
+                    os.kill(pid, sig)
+                except ProcessLookupError:
+                    break
+            killed.append(pid)
+    return killed
+
+
+def stop_process(p: subprocess.Popen[Any], timeout: float = 10.0, sig: int = signal.SIGINT) -> None:
+    """Stop p and everything it started: SIGCONT and `sig` to p's process group (p itself where
+    it leads none), wait up to `timeout`, then SIGKILL what is left of the tree as it was before
+    the signal (children in sessions of their own too: packing_cell's nodes). Always reaps p."""
+    tree = process_tree(p.pid) if p.poll() is None else []
+    if p.poll() is None:
+        try:
+            group = os.getpgid(p.pid) == p.pid
+            for s in (signal.SIGCONT, sig):
+                os.killpg(p.pid, s) if group else p.send_signal(s)
+        except ProcessLookupError:
+            pass
+    try:
+        p.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pass
+    # the children get a moment of their own to finish (a node closing its CAN log)
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end and any(_alive(c) for c in tree[1:]):
+        time.sleep(0.05)
+    kill_tree(reversed(tree))
+    if p.poll() is None:
+        p.kill()
+    p.wait(timeout=5.0)
+
+
 def interrupt_all(procs: Iterable[subprocess.Popen[Any]], timeout: float = 10.0) -> None:
-    """SIGINT (after SIGCONT, for a stopped one) to each process still running; kill if it hangs."""
+    """SIGINT (after SIGCONT, for a stopped one) to each process still running and its children;
+    SIGKILL what hangs past the timeout."""
     procs = list(procs)
+    trees = {p.pid: process_tree(p.pid) for p in procs if p.poll() is None}
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGCONT)
             p.send_signal(signal.SIGINT)
+    end = time.monotonic() + timeout
     for p in procs:
         try:
-            p.wait(timeout=timeout)
+            p.wait(timeout=max(0.1, end - time.monotonic()))
         except subprocess.TimeoutExpired:
             p.kill()
+            p.wait(timeout=5.0)
+        kill_tree(reversed(trees.get(p.pid, [])[1:]))

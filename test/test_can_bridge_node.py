@@ -1,14 +1,21 @@
-"""can_bridge_node in-process (its CAN loop in a child process): parameters, state, diagnostics,
-simulated faults and recovery over ROS."""
+"""can_bridge_node in-process (the native motor core on a thread of its own, the simulated drives
+on its in-process bus): parameters, state, diagnostics, simulated faults, a failed bring-up and
+recovery over ROS, and a clean close (also with the context already down, as after Ctrl-C)."""
 
 import json
+import threading
+import time
 
 import pytest
+import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.context import Context
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
+import fivebar_packing.canbus.bridge as bridge_module
+from fivebar_packing.canbus.bridge import BridgeState
 from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
 
 from .rclpy_harness import Harness, wait_for
@@ -18,8 +25,22 @@ from .test_nodes import LATCHED
 @pytest.fixture
 def harness():
     h = Harness()
-    yield h
-    h.close()
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+@pytest.fixture
+def thread_errors():
+    """Exceptions that end any thread (the feedback thread above all) during the test."""
+    errors, old = [], threading.excepthook
+    threading.excepthook = lambda a: errors.append(f'{a.thread.name if a.thread else "?"}: {a.exc_type.__name__}: '
+                                                   f'{a.exc_value}')
+    try:
+        yield errors
+    finally:
+        threading.excepthook = old
 
 
 def _bridge(h, request, **params):
@@ -36,6 +57,18 @@ def _states(h):
 
 def _state(box):
     return json.loads(box[-1].data)['state'] if box else None
+
+
+def _diagnostics(h):
+    box = []
+    h.probe('diag_probe').create_subscription(DiagnosticArray, '/diagnostics', box.append, 10)
+    return box
+
+
+def _cycling(node):
+    """The core's loop runs: its SYNC count goes on growing (generous: only a hang fails)."""
+    n = node.bridge.poll()['syncs']
+    wait_for(lambda: node.bridge.poll()['syncs'] > n + 10, 10.0, 'the motor core stopped cycling')
 
 
 def test_parameters_are_checked_together_and_refused_with_a_reason(harness, request):
@@ -86,4 +119,67 @@ def test_bring_up_fault_and_recover_over_ros(harness, request):
     assert ok.success, ok.message
     wait_for(lambda: _state(states) == 'ready', 5.0, 'ready again')
     wait_for(lambda: diags[-1].status[0].level == DiagnosticStatus.OK, 5.0, 'diagnostics OK again')
-    assert node.bridge.alive
+    assert node.bridge.state == BridgeState.READY
+    _cycling(node)
+
+
+def test_a_failed_bring_up_publishes_the_fault_and_recover_brings_up_again(harness, request, monkeypatch,
+                                                                           thread_errors):
+    """crank_fe's SDO server silent from the start: bring-up fails naming the drive and the step,
+    the node says so on can_bridge/state and /diagnostics and keeps running; once the drive
+    answers, recover brings both up again."""
+    made = []
+
+    def silent_fe(cfg, sim, node_ids=None):
+        bus = real_sim_bus(cfg, sim, node_ids)
+        bus.drive(cfg.joints[1].node_id).silence_sdo(True)
+        made.append(bus)
+        return bus
+    real_sim_bus = bridge_module.sim_bus
+    monkeypatch.setattr(bridge_module, 'sim_bus', silent_fe)
+    node = _bridge(harness, request)
+    states, diags = _states(harness), _diagnostics(harness)
+    probe = harness.probe('operator')
+    wait_for(lambda: _state(states) == 'fault', 30.0, 'the bring-up fault on can_bridge/state')
+    reason = json.loads(states[-1].data)['reason']
+    assert reason.startswith('bring-up failed') and 'crank_fe' in reason, reason
+    wait_for(lambda: diags and diags[-1].status[0].level == DiagnosticStatus.ERROR, 5.0, 'diagnostics at ERROR')
+    assert 'bring-up failed' in diags[-1].status[0].message and 'crank_fe' in diags[-1].status[0].message
+    still = harness.call(probe, Trigger, '/fivebar/can_bridge/recover')
+    assert not still.success and 'crank_fe' in still.message, still.message
+    assert _state(states) == 'fault'
+
+    ok, text = node.bridge.sim('crank_fe', 'silence_sdo', False)
+    assert ok, text
+    res = harness.call(probe, Trigger, '/fivebar/can_bridge/recover')
+    assert res.success, res.message
+    wait_for(lambda: _state(states) == 'ready', 10.0, 'ready after the second bring-up')
+    wait_for(lambda: diags[-1].status[0].level == DiagnosticStatus.OK, 5.0, 'diagnostics OK after the bring-up')
+    assert len(made) == 1, 'the bring-up again reuses the simulated drives'
+    _cycling(node)
+    assert not thread_errors, thread_errors
+
+
+def test_destroy_node_closes_cleanly_also_after_the_context_went_down(request, thread_errors):
+    """As after Ctrl-C in run_node: the context goes down first (publishing fails from then on),
+    the feedback thread lives on without an error until destroy_node, which stops it and closes
+    the bridge (drives disabled, the core's loop stopped)."""
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = None
+    try:
+        node = CanBridgeNode(context=ctx, parameter_overrides=[Parameter('channel', value=f'node_{request.node.name}')])
+        wait_for(lambda: node.bridge.state == BridgeState.READY, 20.0, 'drives ready')
+        rclpy.shutdown(context=ctx)
+        time.sleep(0.5)  # the feedback thread goes on, publishing into a context that is down
+        assert node._thread.is_alive(), thread_errors
+        node.destroy_node()
+        assert not node._thread.is_alive()
+        assert node.bridge.state == BridgeState.CLOSED
+        assert not node.bridge.loop.running
+        assert not node.bridge.poll()['cyclic']
+        assert not thread_errors, thread_errors
+    finally:
+        if node is not None and node._thread.is_alive():
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)

@@ -1,9 +1,11 @@
-"""The fault matrix over ROS: the three nodes in-process (the CAN loop and the simulated drives in
-the bridge's child process). For each fault on each axis: both axes stop, /diagnostics names the
-cause and the axis, nothing moves until recover, recover fails while the cause is there, and after
-the cause is gone recover resumes cycling (new pick/place events). The stop within two motor
-periods is timed from the CAN log in test_can_bridge.py; a stream loss over ROS is
-test_can_processes.py's (the trajectory process stopped with SIGSTOP).
+"""The fault matrix over ROS: the three nodes in-process (the bridge's native motor core on a
+thread of its own, its simulated drives on the core's in-process bus). For each fault on each
+axis: the fault reason and /diagnostics name the cause and the axis, both axes stop and nothing
+moves until recover (the simulated cranks' real angles stand still, joint_states too where the
+drives report, no cycle event), recover is refused while the cause lasts, and once it is gone
+recover resumes cycling (new pick/place events). Judged from states and events, not timing: the
+quick stop in the very next period is test_bridge_stepped.py's (a SteppedClock); a stream loss
+over ROS is test_can_processes.py's (the trajectory process stopped with SIGSTOP).
 """
 
 import json
@@ -24,9 +26,10 @@ from .rclpy_harness import Harness, wait_for
 from .test_nodes import LATCHED, _synthesis
 
 RATE = 50  # Hz: in one test process with the nodes and the probes, a low rate keeps timing slack
-# The nodes, the probes and the executor share one GIL here: a generous look-ahead and grace keep
-# the stream's delays (seen beyond 0.5 s on a loaded CI host) from stopping the cell before a fault is
-# injected. What is tested is the fault handling, not the stream timing.
+# trajectory_node's stream, the probes and the executor share one GIL here (the motor core does
+# not): a generous look-ahead and grace keep a stall of the stream (seen beyond 0.5 s on a loaded
+# CI host) from stopping the cell before a fault is injected. What is tested is the fault
+# handling, not the stream timing; a stall stop that beats an injection is recovered and retried.
 LOOKAHEAD_S = 0.5
 STREAM_SLACK = dict(starve_grace_s=1.5, watchdog_s=3.0)
 STALL_WORDS = ('starved', 'watchdog')  # the bridge's reasons for a stream stall
@@ -99,7 +102,7 @@ def test_each_fault_stops_both_names_the_cause_and_recover_resumes_cycling(cell,
     inject, undo, words = FAULTS[kind]
     try:
         _inject_while_moving(h, bridge, probe, rec, joint, inject, undo, words)
-        _check_held_and_named(h, probe, rec, kind, joint, words)
+        _check_held_and_named(h, bridge, probe, rec, kind, joint, words)
     finally:  # the next case starts from healthy drives whatever happened here
         undone = bridge.bridge.sim(joint, *undo)
         res = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
@@ -126,16 +129,19 @@ def _inject_while_moving(h, bridge, probe, rec, joint, inject, undo, words, atte
     raise AssertionError(f'a stream stall beat the injection {attempts} times: {reason}')
 
 
-def _check_held_and_named(h, probe, rec, kind, joint, words):
+def _check_held_and_named(h, bridge, probe, rec, kind, joint, words):
     reason = rec['states'][-1]['reason']
     assert words in reason and joint in reason, reason
     # diagnostics name the cause and the axis
     wait_for(lambda: rec['diags'] and rec['diags'][-1].status[0].level == DiagnosticStatus.ERROR, 5.0, 'ERROR')
     assert words in rec['diags'][-1].status[0].message and joint in rec['diags'][-1].status[0].message
     # both axes at rest, and nothing moves until recover (the trajectory holds, the stream goes on)
-    time.sleep(0.6)
+    time.sleep(0.6)  # the quick stop ramps down (80 rad/s^2: well under 0.6 s)
     n_joints, n_events = len(rec['joints']), len(rec['events'])
+    cranks = [bridge.bridge.sim_position(j) for j in bridge.cfg.names]
     time.sleep(1.0)
+    moved = np.abs(np.subtract([bridge.bridge.sim_position(j) for j in bridge.cfg.names], cranks)).max()
+    assert moved < 1e-6, f'a crank moved {moved} rad while held'
     held = [js for js in rec['joints'][n_joints:] if js.position]
     if kind not in ('heartbeat', 'tpdo'):  # a silent drive reports nothing; its peer still does
         assert held, 'no joint_states while held'

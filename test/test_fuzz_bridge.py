@@ -1,36 +1,34 @@
-"""Fuzzed setpoint messages at can_bridge_node (issue 6), judged from the CAN log.
+"""Fuzzed setpoint messages at the bridge never reach the bus as unsafe RPDOs (issue 6).
 
-One can_bridge_node (simulated drives, its CAN loop in a child process, every frame logged)
-follows a good setpoint stream; hypothesis-generated sequences of bad and odd
-/fivebar/joint_trajectory messages are published between the good ones: NaN and inf, no points,
-wrong, duplicate, missing or extra joint names, position jumps (of the whole window and inside
-its look-ahead), velocities and accelerations over the limits, positions past the limits,
-arrays of mismatched lengths, zero, repeated and falling time_from_start, stale, old, future
-and malformed header stamps, and serialized messages cut short, bit-flipped or random.
+Deterministic: CanBridge on a SteppedClock (no loop thread; every period is one `step()` of
+simulated time) with the simulated drives on the core's in-process bus, every frame logged.
+A good setpoint stream, serialized as trajectory_node publishes it, goes each period through
+the path can_bridge_node takes for a message (ros/convert.raw_to_window, then bridge.submit);
+hypothesis-generated sequences of bad and odd messages go the same way between the good ones:
+NaN and inf, no points, wrong, duplicate, missing or extra joint names, position jumps (of the
+whole window and inside its look-ahead), velocities and accelerations over the limits,
+positions past the limits, arrays of mismatched lengths, zero, repeated and falling
+time_from_start, stale, old, future and malformed header stamps, and serialized messages cut
+short, bit-flipped or random.
 
-Properties, from the CAN log after the node has shut down and from the node while it runs:
-* no RPDO target is out of the position limits, and no target step exceeds the velocity limit
-  over the time between the two RPDOs with the bridge's own 50 % allowance (check_continuity's,
-  the one test_can_processes.py applies). A NaN target cannot even be encoded: it would end the
-  cyclic loop, which the SYNCs to the end rule out;
-* the cyclic loop never stops (SYNCs to the end), the node keeps spinning and publishing its
-  state and diagnostics (OK at the end), and the bridge keeps following the good stream: no
-  fuzzed message can fault it or stop it (stops that a stall of this busy machine explains, a
-  good stream late by most of its look-ahead or a starved child process, are counted apart);
-* messages the node must refuse are refused and counted (refused_setpoints).
+Properties:
+* every message the checks must refuse is refused at once with a reason ('node'); a window
+  that passes the checks but does not join up with the targets is refused by the core in the
+  period that takes it ('loop');
+* no fuzzed sequence stops the bridge: it follows the good stream throughout, and a few periods
+  after each sequence the targets are the good stream's again;
+* in the CAN log, read after close: no RPDO target is out of the position limits, no target
+  step exceeds the velocity limit over the time between two RPDOs with the bridge's own 50 %
+  allowance (check_continuity's), and one SYNC went out every period of the fuzz.
 
-The node is started once; hypothesis runs inside the one test (derandomized: the same sequences
-every run).
+One small ROS-level case: a garbled message published at can_bridge_node is refused with a
+reason in /diagnostics. Derandomized: the same sequences every run.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
-import os
-import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -42,15 +40,15 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from std_msgs.msg import String
-from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from fivebar_packing.core.drive import JointCalibration
-from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
-from fivebar_packing.ros.convert import peek_stamp
+from fivebar_packing.canbus.bridge import BridgeConfig, BridgeState, CanBridge, SimSpec, SteppedClock
+from fivebar_packing.core.drive import JointCalibration, JointLimits, SetpointError
+from fivebar_packing.core.paths import shipped_config
+from fivebar_packing.nodes.can_bridge_node import SETPOINT_QOS, CanBridgeNode
+from fivebar_packing.ros.convert import raw_to_window
 
 from .rclpy_harness import Harness, wait_for
 from .test_nodes import LATCHED
@@ -61,13 +59,15 @@ MAX_V, MAX_A = 6.0, 40.0  # the bridge's defaults
 POSITION_LIMIT = 50.0  # rad, narrow enough that an out-of-limit target is easy to spot
 DT = 2 * PERIOD  # between the look-ahead points
 LOOKAHEAD = 120  # points after the first: 0.96 s
-# Slack for a busy 2-core machine: the good stream is a Python thread beside the node's executor, and
-# whole-process stalls of 0.3-0.9 s were seen here (windows then reach the loop stale or late).
-WATCHDOG_S, GRACE_S = 2.0, 1.0
 AMPLITUDE, OMEGA = 0.3, 2.0  # the good stream: rad, rad/s (0.6 rad/s, 1.2 rad/s^2 at most)
 NAMES = ['crank_ab', 'crank_fe']
-CAL = {0x201: JointCalibration('crank_ab', 1), 0x202: JointCalibration('crank_fe', 2)}  # the node's defaults
-N_SEQUENCES = 60
+JOINTS = (JointCalibration('crank_ab', 1), JointCalibration('crank_fe', 2))  # the node's defaults
+CAL = {0x200 + j.node_id: j for j in JOINTS}
+LIMITS = JointLimits(position_min=(-POSITION_LIMIT,) * 2, position_max=(POSITION_LIMIT,) * 2,
+                     max_velocity=MAX_V, max_acceleration=MAX_A)
+N_SEQUENCES = 150
+GOOD_TAG, FUZZ_TAG = 1, 2  # the node's series tags: the followed publisher, another one
+MAX_PAUSE = 5  # periods the good stream may stay away: within the starve grace (0.04 s) and the watchdog
 
 
 def _stamp(t: float) -> tuple[int, int]:
@@ -94,6 +94,10 @@ class Motion:
         acc = self.sign * AMPLITUDE * OMEGA**2 * np.cos(u)
         return pos, vel, acc
 
+    def window(self, t0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        t = t0 + DT * np.arange(LOOKAHEAD + 1)
+        return (t, *self.at(t))
+
 
 def window_msg(t0: float, pos, vel, acc, names=NAMES, dt=DT) -> JointTrajectory:
     msg = JointTrajectory(joint_names=list(names))
@@ -104,66 +108,12 @@ def window_msg(t0: float, pos, vel, acc, names=NAMES, dt=DT) -> JointTrajectory:
     return msg
 
 
-class GoodStream:
-    """Setpoint windows like trajectory_node's, every 10 ms on a thread, from the motion."""
-
-    def __init__(self, pub):
-        self.pub = pub
-        self.sent = 0
-        self.times: list[float] = []
-        self.stamps: set[int] = set()  # us
-        self.thread: threading.Thread | None = None
-
-    def start(self, start) -> None:
-        self.motion = Motion(start, time.time())
-        self.still = False
-        self.pause_until = 0.0
-        self.running = True
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def window(self, t0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        t = t0 + DT * np.arange(LOOKAHEAD + 1)
-        pos, vel, acc = self.motion.at(t)
-        if self.still:
-            pos, vel, acc = np.repeat(self.motion.start[None], t.size, 0), np.zeros_like(vel), np.zeros_like(acc)
-        return t, pos, vel, acc
-
-    def _run(self) -> None:
-        while self.running:
-            if time.time() < self.pause_until:  # a late publisher: the bridge lives on the look-ahead
-                time.sleep(0.001)
-                continue
-            t, pos, vel, acc = self.window(time.time())
-            try:
-                self.pub.publish(window_msg(t[0], pos, vel, acc))
-            except Exception:  # the context went down at the end
-                return
-            self.sent += 1
-            self.times.append(time.time())
-            self.stamps.add(round(t[0] * 1e6))
-            time.sleep(0.01)
-
-    def come_to_rest(self) -> None:
-        """Hold still from the next rest of the motion (sin = 0), where the still stream joins up."""
-        u = OMEGA * (time.time() - self.motion.t0)
-        t_rest = self.motion.t0 + math.pi * math.ceil(u / math.pi + 1e-9) / OMEGA
-        time.sleep(max(0.0, t_rest - time.time()) + 0.002)
-        self.motion.start = self.motion.at(np.array([t_rest]))[0][0]
-        self.still = True
-
-    def stop(self) -> None:
-        self.running = False
-        if self.thread is not None:
-            self.thread.join(1.0)
-
-
 # -- the fuzzed messages ------------------------------------------------------------------------------
 
-# What the node must do with a message: refuse it in its own checks ('node': counted in
-# node.refused, unless the forwarding filter drops it unread, which a stamp of 'now' may let
-# happen), refuse it in the CAN loop ('loop': counted only if it reaches the loop, which takes the
-# newest window once a period), or either take or refuse it ('any').
+# What the bridge must do with a message: refuse it at once, in the node's conversion
+# (raw_to_window) or in the core's window check (submit): 'node'; refuse it in the core's period
+# (continuity, from the cranks' targets) if it is still the newest when the period takes it:
+# 'loop'; or either take or refuse it: 'any'.
 @dataclass
 class Fuzz:
     kind: str
@@ -175,7 +125,8 @@ class Fuzz:
 
 BAD_FLOATS = st.sampled_from([math.nan, math.inf, -math.inf, -math.nan])
 STAMP_SHIFTS = {  # s relative to the newest good stamp
-    'ahead': 0.0085,  # just past the node's forwarding filter (one window each 8 ms)
+    'ahead': 1.5 * PERIOD,  # inside the core's bound for a window from the future (two periods)
+    'past_bound': 2.5 * PERIOD,  # just past it: refused as from the future
     'old': -0.05, 'stale': -1.0, 'very_stale': -1e4, 'epoch': None, 'negative': None,
     'future': 1.0, 'far_future': 1e6, 'int32_max': None, 'bad_nanosec': None,
 }
@@ -378,182 +329,170 @@ def unsafe_steps(t, q):
     return np.flatnonzero(np.abs(np.diff(q)) > allowed)
 
 
+# -- the stepped bridge -------------------------------------------------------------------------------
+
+class SteppedCell:
+    """The bridge on simulated time, fed as can_bridge_node feeds it: raw message -> raw_to_window
+    -> submit. `offer` returns '' when taken, else the reason it was refused."""
+
+    def __init__(self, log_file: str):
+        cfg = BridgeConfig(joints=JOINTS, eds=shipped_config('hybrid_servo.eds'), limits=LIMITS, motor_rate_hz=RATE,
+                           can_log_file=log_file)
+        self.clock = SteppedClock()
+        self.bridge = CanBridge(cfg, SimSpec(), clock=self.clock)
+        self.last_offer: Fuzz | None = None  # the newest window handed over since the last period
+        self.loop_refusals: list[str] = []
+        self.periods = 0
+
+    def offer(self, raw: bytes, tag: int) -> str:
+        try:
+            window = raw_to_window(raw, tuple(NAMES), LIMITS)
+        except SetpointError as exc:
+            return f'node: {exc}'
+        return self.bridge.submit(window, tag)
+
+    def good(self, motion: Motion) -> None:
+        t, pos, vel, acc = motion.window(self.clock.now)
+        why = self.offer(serialize_message(window_msg(t[0], pos, vel, acc)), GOOD_TAG)
+        assert not why, f'the good stream refused at {self.clock.now:.3f} s: {why}'
+        self.last_offer = None
+
+    def step(self) -> None:
+        """One period; a 'loop' window still the newest when the period takes it must be refused in it."""
+        before = self.bridge.poll()['refused']
+        self.bridge.step()
+        self.periods += 1
+        f, self.last_offer = self.last_offer, None
+        if f is not None and f.expect == 'loop':
+            snap = self.bridge.poll()
+            assert snap['refused'] == before + 1, f'{f.kind} ({f.note}) was not refused by the core'
+            self.loop_refusals.append(snap['last_refusal'])
+
+    def run(self, periods: int, motion: Motion | None) -> None:
+        """`periods` periods, a good window before each unless `motion` is None (the stream away)."""
+        for _ in range(periods):
+            if motion is not None:
+                self.good(motion)
+            self.step()
+
+
 # -- the test ------------------------------------------------------------------------------------------
 
 @pytest.fixture
-def cell(tmp_path):
-    h = Harness()
+def stepped(tmp_path):
     log = tmp_path / 'can.log'
-    params = {'channel': f'fuzz_bridge_{os.getpid()}', 'can_log_file': str(log), 'motor_rate_hz': RATE,
-              'watchdog_s': WATCHDOG_S, 'starve_grace_s': GRACE_S}
-    for axis in ('crank_ab', 'crank_fe'):
-        params[f'{axis}.position_min'] = -POSITION_LIMIT
-        params[f'{axis}.position_max'] = POSITION_LIMIT
-    overrides = [Parameter(k, value=v) for k, v in params.items()]
-    node = h.add(CanBridgeNode(context=h.context, parameter_overrides=overrides))
-    probe = h.probe('fuzzer')
-    states, diags = [], []
-    probe.create_subscription(String, '/fivebar/can_bridge/state',
-                              lambda m: states.append({**json.loads(m.data), 'at': time.time()}), LATCHED)
-    probe.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
-    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    good_pub = probe.create_publisher(JointTrajectory, '/fivebar/joint_trajectory', qos)
-    fuzz_pub = probe.create_publisher(JointTrajectory, '/fivebar/joint_trajectory', qos)
-    closed = []
-
-    def close():  # once: the test closes early, to read the whole CAN log
-        if not closed:
-            closed.append(True)
-            h.close()
+    cell = SteppedCell(str(log))
     try:
-        yield h, close, node, probe, states, diags, good_pub, fuzz_pub, log
+        cell.bridge.open()
+        yield cell, log
     finally:
-        close()
+        cell.bridge.close()
 
 
-def _diag_values(diags):
-    return {kv.key: kv.value for kv in diags[-1].status[0].values}
-
-
-def test_fuzzed_setpoints_never_reach_the_bus(cell):
-    h, close, node, probe, states, diags, good_pub, fuzz_pub, log = cell
-    wait_for(lambda: states and states[-1]['state'] == 'ready', 30.0, 'drives ready')
-    # every setpoint message as this process's executor delivers it: (arrival, stamp)
-    arrivals: list[tuple[float, float | None]] = []
-    probe.create_subscription(JointTrajectory, '/fivebar/joint_trajectory',
-                              lambda raw: arrivals.append((time.time(), peek_stamp(raw))),
-                              QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
-    # how many setpoint messages the node's own callback has taken, sampled every 5 ms: a stall
-    # of its callback (this process's executor) shows as a flat stretch
-    taken: list[tuple[float, int]] = []
-    sampling = threading.Event()
-
-    def sample_taken():
-        while not sampling.is_set() and h._thread.is_alive():  # ends with the harness, also on a failure
-            taken.append((time.time(), node.stream_count))
-            time.sleep(0.005)
-    threading.Thread(target=sample_taken, daemon=True).start()
-    stream = GoodStream(good_pub)
-    stream.start(states[-1]['position'])
-    wait_for(lambda: states[-1]['state'] == 'following', 10.0, f'following the good stream: {states[-1]}')
-    time.sleep(0.2)
-    refused_before = node.refused
-    sent: list[tuple[float, Fuzz]] = []
-    left_following: list[tuple] = []
-    stalls: list[tuple] = []
+def test_fuzzed_setpoints_never_reach_the_bus(stepped):
+    cell, log = stepped
+    bridge = cell.bridge
+    assert bridge.state == BridgeState.READY
+    motion = Motion(bridge.positions(), bridge.clock.now)
+    cell.run(5, motion)
+    assert bridge.state == BridgeState.FOLLOWING, bridge.reason
+    cell.run(50, motion)  # moving
+    sent: list[tuple[float, Fuzz, str]] = []
+    t_start, periods_start = bridge.clock.now, cell.periods
 
     @settings(derandomize=True, deadline=None, max_examples=N_SEQUENCES, phases=[Phase.explicit, Phase.generate],
               suppress_health_check=list(HealthCheck))
-    @given(seq=st.lists(st.tuples(fuzz_messages(), st.sampled_from([0.0, 0.002, 0.005, 0.012]),
-                                  st.sampled_from([0.0, 0.0, 0.0, 0.05])), min_size=1, max_size=6))
+    @given(seq=st.lists(st.tuples(fuzz_messages(), st.integers(0, 3), st.sampled_from([0, 0, 0, MAX_PAUSE])),
+                        min_size=1, max_size=6))
     def fuzz(seq):
-        n_states = len(states)
         for f, gap, pause in seq:
-            now = time.time()
-            msg = f.build(now, stream.window)
+            now = bridge.clock.now
+            msg = f.build(now, motion.window)
             if isinstance(msg, JointTrajectory):
                 _restamp(msg, f.stamp, now)
-            stream.pause_until = now + pause  # sometimes the fuzzed message is the last for a while
-            fuzz_pub.publish(msg)
-            sent.append((now, f))
-            time.sleep(gap + pause)
-        time.sleep(0.03)
-        assert node.bridge.alive, 'the CAN loop process died'
-        assert h._thread.is_alive(), 'the executor stopped spinning'
-        if len(states) != n_states or states[-1]['state'] != 'following':
-            judge_stop()
-            _follow_again(h, probe, states, stream)
-
-    def judge_stop():
-        at = states[-1]['at']
-        recent = [f'{f.kind} ({f.note}, stamp {f.stamp}) {ts - at:+.3f} s' for ts, f in sent if at - 1.0 < ts <= at]
-        def largest_gap(times):
-            t = np.array([x for x in times if at - 1.0 < x <= at])
-            return float(np.diff(t).max()) if t.size > 1 else math.inf
-        gap, delivery_gap = largest_gap(stream.times), largest_gap([a for a, _ in arrivals])
-        # the node's callback: the longest time its count stood still in the watchdog's span
-        span = [(t, n) for t, n in taken if at - WATCHDOG_S < t <= at]
-        changes = [t for (_, n), (t, m) in itertools.pairwise(span) if m != n]
-        node_gap = float(np.diff([span[0][0], *changes, at]).max()) if span else math.inf
-        # how late the good stream's windows arrived: a backlog in this process makes them stale
-        latency = max([a - st for a, st in arrivals if at - 1.0 < a <= at and st is not None
-                       and round(st * 1e6) in stream.stamps], default=0.0)
-        loop = node.bridge.status
-        cause = (states[-1]['state'], states[-1]['reason'], f'largest gap of the good stream in the last second '
-                 f'{gap:.3f} s, of the executor delivering it {delivery_gap:.3f} s, latency {latency:.3f} s, '
-                 f'the node taking none for {node_gap:.3f} s', recent,
-                 f"the loop refused {loop.get('refused')}, last: {loop.get('last_refusal')}")
-        # A stall of this whole process longer than the look-ahead, in publishing or in the
-        # executor that delivers the stream to the node, starves the bridge, and a starved child
-        # process misses heartbeats or TPDOs, whatever the fuzz did (a busy machine): counted, not
-        # blamed on the fuzz.
-        load = (max(gap, delivery_gap, latency, node_gap) > 0.8 * LOOKAHEAD * DT
-                or any(w in states[-1]['reason'] for w in ('heartbeat', 'TPDO')))
-        (stalls if load else left_following).append(cause)
+                msg = serialize_message(msg)
+            why = cell.offer(msg, FUZZ_TAG)
+            sent.append((now, f, why))
+            if f.expect == 'node':
+                assert why, f'{f.kind} ({f.note}, stamp {f.stamp}) was taken'
+            cell.last_offer = None if why else f
+            cell.run(gap, motion)
+            if pause:  # the good stream away for a while (the fuzzed message the newest), then back
+                cell.run(pause, None)
+                cell.run(1, motion)
+            assert bridge.state == BridgeState.FOLLOWING, \
+                f'{f.kind} ({f.note}, stamp {f.stamp}) stopped the bridge: {bridge.state}: {bridge.reason}'
+        cell.run(6, motion)
+        assert bridge.state == BridgeState.FOLLOWING, f'{bridge.state}: {bridge.reason} after {seq}'
+        want = motion.at(np.array([bridge.clock.now]))[0][0]
+        got = [a['target'] for a in bridge.poll()['axes']]
+        assert np.abs(np.array(got) - want).max() < 1e-3, f'not back on the good stream: {got} vs {want} after {seq}'
 
     fuzz()
-    t_end = time.time()
-    for _ in range(2):  # a stall while the stream comes to rest is judged as one during the fuzz
-        time.sleep(0.3)
-        stream.come_to_rest()
-        time.sleep(0.3)
-        n_diag = len(diags)
-        wait_for(lambda n=n_diag: len(diags) > n + 1, 5.0, "diagnostics after the fuzz")  # one whole second after
-        if states[-1]['state'] != 'fault':
-            break
-        judge_stop()
-        _follow_again(h, probe, states, stream)
-    sampling.set()
-    values = _diag_values(diags)
-    assert diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message
-    refused_here = node.refused - refused_before
-    assert node.bridge.alive and h._thread.is_alive()
-    stream.stop()
-    node_must_refuse = sum(f.expect == 'node' and f.stamp != 'now' for _, f in sent)
-    print(f'{len(sent)} fuzzed messages in {N_SEQUENCES} sequences among {stream.sent} good ones; the node refused '
-          f'{refused_here} (at least {node_must_refuse} expected), refused_setpoints {values["refused_setpoints"]}, '
-          f'last: {values["last_refusal"]}')
-    for x in left_following + stalls:
-        print('left following:', x)
-    close()  # the bridge closes the bus and the log
+    t_end, periods = bridge.clock.now, cell.periods - periods_start
+    refused = [w for _, _, w in sent if w]
+    print(f'{len(sent)} fuzzed messages in {N_SEQUENCES} sequences; refused at once {len(refused)} '
+          f'(by the node\'s conversion {sum(w.startswith("node: ") for w in refused)}), in a period '
+          f'{len(cell.loop_refusals)}')
+    assert sum(f.expect == 'node' for _, f, _ in sent) >= N_SEQUENCES // 2  # the fuzz reaches the checks
+    assert all('jumps' in r for r in cell.loop_refusals), set(cell.loop_refusals)
+    bridge.close()  # the bridge closes the bus and the log
 
     frames = list(can.LogReader(str(log)))
     syncs = np.array([m.timestamp for m in frames if m.arbitration_id == 0x80])
     problems = []
-    for cob in (0x201, 0x202):
+    for cob in CAL:
         t, _, q = rpdo_targets(frames, cob)
-        assert t.size > 1000 and np.isfinite(q).all()
+        assert t.size > periods and np.isfinite(q).all()
         if (np.abs(q) > POSITION_LIMIT).any():
             problems.append(f'{hex(cob)}: target {q[np.argmax(np.abs(q))]:.4f} rad past the limit')
         idx = unsafe_steps(t, q)
         for i in idx[:5]:
-            before = [f'{f.kind} ({f.note}, stamp {f.stamp}) {t[i] - ts:+.3f} s' for ts, f in sent
-                      if 0 <= t[i] - ts < 0.3]
+            before = [f'{f.kind} ({f.note}, stamp {f.stamp}) {t[i] - ts:+.3f} s' for ts, f, _ in sent
+                      if 0 <= t[i] - ts < 0.1]
             problems.append(f'{hex(cob)}: velocity limit broken at {t[i]:.3f}: target {q[i]:.5f} -> {q[i + 1]:.5f} '
-                            f'-> {q[min(i + 2, q.size - 1)]:.5f} rad; fuzz just before: {before[-4:]}')
+                            f'rad; fuzz just before: {before[-4:]}')
         if idx.size > 5:
             problems.append(f'{hex(cob)}: ... {idx.size} steps over the limit in all')
     assert not problems, '\n'.join(problems)
-    during = syncs[(syncs > sent[0][0]) & (syncs < t_end)]
-    assert syncs[-1] > t_end + 0.5 and during.size > 0.8 * RATE * (t_end - sent[0][0]), \
-        'the cyclic loop stopped during the fuzz'
-    assert np.diff(during).max() < 0.5, 'the cyclic loop paused during the fuzz'
-    assert not left_following, f'fuzzed messages stopped the bridge following the good stream: {left_following}'
-    # a stall ends the judging of its sequence only; most sequences must be judged
-    assert len(stalls) <= N_SEQUENCES // 6, f'the good stream stalled too often to judge the fuzz: {stalls}'
-    # Best effort, keep last 5: a burst may lose one now and then (and a fuzzed message the node
-    # must refuse is never refused by the good stream).
-    assert 0.8 * node_must_refuse <= refused_here <= len(sent), (refused_here, node_must_refuse)
-    assert int(values['refused_setpoints']) >= refused_here
+    during = syncs[(syncs > t_start) & (syncs <= t_end + 1e-9)]
+    assert during.size == periods, ('a SYNC for every period of the fuzz', during.size, periods)
 
 
-def _follow_again(h, probe, states, stream):
-    """After a fault or a hold: recover and restart the good stream at the drives' position."""
-    stream.stop()
-    wait_for(lambda: states[-1]['state'] in ('fault', 'ready'), 2.0, f'a stop after {states[-1]}')
-    if states[-1]['state'] == 'fault':
-        res = h.call(probe, Trigger, '/fivebar/can_bridge/recover')
-        assert res.success, res.message
-        wait_for(lambda: states[-1]['state'] == 'ready', 5.0, 'ready after recover')
-    stream.start(states[-1]['position'])
-    wait_for(lambda: states[-1]['state'] == 'following', 5.0, 'following again')
+# -- one case over ROS -----------------------------------------------------------------------------------
+
+@pytest.fixture
+def harness():
+    h = Harness()
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+def test_a_garbled_message_is_refused_with_a_reason_in_diagnostics(harness, request):
+    node = harness.add(CanBridgeNode(context=harness.context, parameter_overrides=[
+        Parameter('channel', value=f'fuzz_{request.node.name}')]))
+    probe = harness.probe('fuzzer')
+    states, diags = [], []
+    probe.create_subscription(String, '/fivebar/can_bridge/state', lambda m: states.append(json.loads(m.data)),
+                              LATCHED)
+    probe.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    pub = probe.create_publisher(JointTrajectory, '/fivebar/joint_trajectory', SETPOINT_QOS)
+    wait_for(lambda: states and states[-1]['state'] == 'ready', 30.0, 'drives ready')
+    wait_for(lambda: pub.get_subscription_count() >= 1, 10.0, 'the bridge subscribed')
+    good = window_msg(0.0, [[0.0, 0.0]] * 3, [[0.0, 0.0]] * 3, [[0.0, 0.0]] * 3)
+    cut = serialize_message(good)[:37]
+
+    def values():
+        return {kv.key: kv.value for kv in diags[-1].status[0].values} if diags else {}
+
+    def refused_for(words):
+        pub.publish(cut if words == 'unreadable' else nan)  # again until taken (discovery, best effort)
+        v = values()
+        return v and int(v['refused_setpoints']) >= 1 and words in v['last_refusal']
+    wait_for(lambda: refused_for('unreadable'), 20.0, f'the cut message refused in /diagnostics: {values()}')
+    nan = window_msg(0.0, [[math.nan, 0.0]] * 3, [[0.0, 0.0]] * 3, [[0.0, 0.0]] * 3)
+    wait_for(lambda: refused_for('non-finite'), 20.0, f'the NaN message refused in /diagnostics: {values()}')
+    assert states[-1]['state'] == 'ready' and node.bridge.state == BridgeState.READY
+    assert diags[-1].status[0].level == DiagnosticStatus.OK, diags[-1].status[0].message  # a refusal is no fault

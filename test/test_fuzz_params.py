@@ -17,7 +17,8 @@ Properties:
   frozen parameter dataclass (SynthesisParams, TrajectoryParams, the bridge's BridgeConfig) is
   unchanged after a refusal and reflects the new values after an acceptance;
 * every node keeps running: the executor spins, trajectory_node's stream thread and the bridge's
-  CAN loop process are alive, and each node still answers its services.
+  feedback thread are alive, the bridge's motor core still cycles (its SYNC count grows) and is
+  neither closed nor back at init, and each node still answers its services.
 
 Derandomized: the same sets on every run.
 """
@@ -111,9 +112,11 @@ def cell(tmp_path_factory):
             assert clients[key].wait_for_service(timeout_sec=10.0), name
         return clients[key]
 
-    yield {'h': h, 'synthesis': synthesis, 'trajectory': trajectory, 'bridge': bridge, 'paths': paths,
-           'client': client, 'dir': d}
-    h.close()
+    try:
+        yield {'h': h, 'synthesis': synthesis, 'trajectory': trajectory, 'bridge': bridge, 'paths': paths,
+               'client': client, 'dir': d}
+    finally:
+        h.close()
 
 
 # -- values -------------------------------------------------------------------------------------------
@@ -223,7 +226,14 @@ def expected_frozen(node, before, values: dict):
 def alive(cell) -> None:
     assert cell['h']._thread.is_alive(), 'the executor stopped spinning'
     assert cell['trajectory']._thread.is_alive(), "trajectory_node's setpoint stream stopped"
-    assert cell['bridge'].bridge.alive, "can_bridge_node's CAN loop process died"
+    bridge = cell['bridge']
+    assert bridge._thread.is_alive(), "can_bridge_node's feedback thread ended"
+    snap = bridge.bridge.poll()
+    # ready, following, or a fault an accepted set may cause (a tight following error limit): never
+    # closed or back to init
+    assert snap['state'] in ('ready', 'following', 'fault'), f"the bridge is {snap['state']}: {snap['reason']}"
+    syncs = snap['syncs']  # the core's loop goes on (generous: only a hang fails)
+    wait_for(lambda: bridge.bridge.poll()['syncs'] > syncs, 5.0, "can_bridge_node's motor core stopped cycling")
 
 
 def _values_now(node) -> dict:

@@ -610,25 +610,8 @@ def _check(f):
     return mc.check_window(*f, *LIMITS, NAMES)
 
 
-def test_a_good_window_passes():
-    assert _check(_fields()) == ''
-
-
-@pytest.mark.parametrize('mutate, reason', [
-    (lambda f: f.__setitem__(1, np.where(np.arange(10).reshape(5, 2) == 3, np.nan, f[1])), 'non-finite positions'),
-    (lambda f: f.__setitem__(2, f[2] * np.inf), 'non-finite velocities'),
-    (lambda f: f.__setitem__(1, f[1] + 20.0), 'outside'),
-    (lambda f: f.__setitem__(2, f[2] * 10.0), 'velocity'),
-    (lambda f: f.__setitem__(3, f[3] * 100.0), 'acceleration'),
-    (lambda f: f.__setitem__(0, f[0][::-1].copy()), 'not increasing'),
-])
-def test_unsafe_windows_are_refused_with_the_reason(mutate, reason):
-    f = _fields()
-    mutate(f)
-    assert reason in _check(f)
-
-
 def test_check_window_texts_match_drive_py():
+    """The cases themselves are test_drive.py's (core.drive delegates to these); here the exact texts."""
     t, pos, vel, acc = _fields()
     assert _check([t, pos + 20.0, vel, acc]) == 'crank_ab position 19.49..19.5 rad outside -10..10 rad'
     assert _check([t, pos, vel * 10, acc]) == 'crank_ab velocity 8.663 rad/s over the limit 6 rad/s'
@@ -641,19 +624,6 @@ def test_check_window_texts_match_drive_py():
     p2 = np.array([[0.0, 0.0], [0.0, 0.2]])
     assert _check([t2, p2, np.zeros((2, 2)), np.zeros((2, 2))]) == (
         'crank_fe look-ahead moves at 30 rad/s between points 0 and 1 (at most 9 rad/s): a jump in the look-ahead')
-
-
-def test_hermite_sampling_is_exact_for_cubics_and_ends_at_the_look_ahead():
-    t = np.linspace(0.0, 0.02, 11)
-    p = (t**3 - 2 * t)[:, None] * np.ones(2)
-    v = (3 * t**2 - 2)[:, None] * np.ones(2)
-    for tq in (0.0013, 0.0101, 0.0199):
-        pos, vel = mc.sample_window(t, p, v, tq)
-        np.testing.assert_allclose(pos, tq**3 - 2 * tq, atol=1e-12)
-        np.testing.assert_allclose(vel, 3 * tq**2 - 2, atol=1e-9)
-    assert mc.sample_window(t, p, v, 0.0201) is None
-    np.testing.assert_allclose(mc.sample_window(t, p, v, -1.0)[0], p[0])
-    np.testing.assert_allclose(mc.sample_window(t[:1], p[:1], v[:1], 0.0)[0], p[0])
 
 
 def test_decode_state_and_constants():

@@ -267,10 +267,10 @@ def nodes(tmp_path_factory):
 
     HOME points at an empty folder, so synthesis_node's default state_dir (~/.fivebar_packing)
     holds no saved result and the mechanism.* parameters are the paper's Table 11 ones. The
-    CAN bridge keeps its default virtual channel can0: python-can's virtual bus lives inside one
-    process, and the bridge's CAN loop and simulated drives run in a child process of their own,
-    so no other test's bus can reach it. No executor spins: declarations and entities are all
-    that is compared.
+    CAN bridge keeps its default channel can0: its simulated drives sit on the motor core's own
+    in-process bus, which no other test's bus can reach. No executor spins: declarations and
+    entities are all that is compared (the joint_trajectory subscription is polled by the
+    bridge's feedback thread, not the executor, and is compared like any other).
     """
     from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
     from fivebar_packing.nodes.synthesis_node import SynthesisNode

@@ -227,12 +227,15 @@ class _FrameLog:
         if lost > self._lost:
             text = f'fivebar motor core: {lost - self._lost} frames lost from this log (ring full)'
             self._lost = lost
+            # In the log's own time base (a stepped clock's is not the wall clock): the ring keeps
+            # the oldest frames, so the lost ones came after the last frame written.
+            stamp = frames[-1][0] * 1e-9 + self._wall_offset if frames else time.time()
             log_event = getattr(self._writer, 'log_event', None)
             if log_event is not None:  # ASC and BLF carry text events
-                log_event(text, time.time())
+                log_event(text, stamp)
             else:  # candump .log has no comments: a note beside it
                 with open(self.path + '.lost', 'a') as note:
-                    note.write(f'{time.time():.6f} {text}\n')
+                    note.write(f'{stamp:.6f} {text}\n')
 
     def stop(self) -> None:
         self._writer.stop()

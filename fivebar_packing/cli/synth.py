@@ -1,10 +1,13 @@
 """fivebar-synth: synthesise the five-bar packing mechanism and compare it with the paper.
 
+  fivebar-synth path --out FILE.yaml|.csv [--geometry FILE] [--crate-width MM ...]
   fivebar-synth run --out DIR [--points FILE] [--seed N] [--pop N] [--gens N] [--cycle-s S]
   fivebar-synth evaluate --xA .. --yA .. --L3 .. --L6 .. --alpha .. --beta .. [--points FILE] [--json]
   fivebar-synth animate --result DIR/result.json --out cycle.gif [--frames N] [--fps N] [--still FILE.png]
 
-Bad input (points file, option values) exits with status 2 and one line naming the problem.
+Exit status: 0 done; 2 bad input (points or geometry file, option values, a geometry that cannot
+work), one line naming the problem; 3 (run) no candidate meets the requirements: result.json is
+written and records them, each unmet one is printed with its figure.
 """
 
 from __future__ import annotations
@@ -22,6 +25,15 @@ import numpy as np
 
 from ..core import paper
 from ..core.compare import comparison
+from ..core.geometry import (
+    GEOMETRY_FIELDS,
+    GeometryError,
+    curve_distance,
+    generate_path,
+    load_geometry,
+    path_csv,
+    path_yaml,
+)
 from ..core.kinematics import forward
 from ..core.pipeline import synthesize, to_json
 from ..core.points import DesiredPath, PointsError, default_points_file, load_points
@@ -100,6 +112,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "have; default 0.91 (the paper's); 'none' switches the limit off")
     run.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     run.add_argument('--quiet', action='store_true', help='no progress and no table')
+    pa = sub.add_parser('path', help="the desired path from the cell's geometry (Section 2.1), as a points file")
+    pa.add_argument('--out', required=True, type=Path, help='points file to write (.yaml with comments, or .csv)')
+    pa.add_argument('--geometry', type=Path, help='geometry YAML (default: config/cell_geometry.yaml)')
+    for field in GEOMETRY_FIELDS:
+        opt = '--' + field.removesuffix('_mm').removesuffix('_deg').replace('_', '-')
+        pa.add_argument(opt, dest=field, type=_float_in(-1e6, 1e6, opt), help=f'override {field}')
     ev = sub.add_parser('evaluate', help='derived links, objectives and constraints of one mechanism')
     for name, what in (('--xA', 'mm'), ('--yA', 'mm'), ('--L3', 'mm'), ('--L6', 'mm'), ('--alpha', 'rad'),
                        ('--beta', 'rad')):
@@ -285,6 +303,31 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_path(args: argparse.Namespace) -> int:
+    from ..core.paths import shipped_config
+
+    out: Path = args.out
+    if out.suffix.lower() not in ('.yaml', '.yml', '.csv'):
+        raise UsageError(f'--out must name a .yaml or .csv file, got {str(out)!r}')
+    src = args.geometry if args.geometry is not None else shipped_config('cell_geometry.yaml')
+    g = load_geometry(src, **{f: getattr(args, f) for f in GEOMETRY_FIELDS})
+    gen = generate_path(g)
+    text = path_csv(gen) if out.suffix.lower() == '.csv' else path_yaml(g, gen)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out, text)
+    except OSError as exc:
+        raise UsageError(f'--out {out}: {exc.strerror or exc}') from None
+    n_key = int(gen.key.sum())
+    print(f'wrote {out}: {gen.xy.shape[0]} points, {n_key} key, M = {gen.xy[gen.place[0]].round(3).tolist()}, '
+          f'N = {gen.xy[gen.place[1]].round(3).tolist()}')
+    table2 = load_points(default_points_file())
+    if gen.xy.shape == table2.xy.shape:
+        print(f'largest distance from Table 2 (either path from the other\'s polyline): '
+              f'{curve_distance(gen.xy, table2.xy):.1f} mm')
+    return 0
+
+
 def _cmd_animate(args: argparse.Namespace) -> int:
     from . import animate
 
@@ -306,8 +349,10 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_evaluate(args)
         if args.command == 'animate':
             return _cmd_animate(args)
+        if args.command == 'path':
+            return _cmd_path(args)
         return _cmd_run(args)
-    except (UsageError, PointsError, SynthesisError, ValueError) as exc:
+    except (UsageError, PointsError, GeometryError, SynthesisError, ValueError) as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -24,7 +24,8 @@ from . import profile as prof
 from .kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from .motion import CycleEvent, CycleProfile, ServoLimits, check_profile
 from .pipeline import Requirements, cycle_profile, profile_for_mechanism, synthesize
-from .points import DesiredPath, PointsError, default_points_file, load_points
+from .geometry import GeometryError
+from .points import DesiredPath, PointsError, default_points_file, load_points, path_from_geometry
 from .scene import path_doc
 from .synthesis import SynthesisError, SynthesisSettings
 from .timescale import packages_per_minute, time_optimal
@@ -40,6 +41,7 @@ class CellRequest:
     """Everything a (re)synthesis needs; plain values so it can cross into a worker process."""
 
     points_file: str = ''
+    geometry_file: str = ''  # when set, the path is generated from this cell geometry instead
     population: int = 100
     generations: int = 100
     seed: int = 1
@@ -60,6 +62,8 @@ class CellRequest:
                                     dwell_p_s=self.dwell_p_s, dwell_m_s=self.dwell_m_s, dwell_n_s=self.dwell_n_s)
 
     def path(self) -> DesiredPath:
+        if self.geometry_file:
+            return path_from_geometry(self.geometry_file)
         return load_points(self.points_file or default_points_file())
 
 
@@ -178,7 +182,7 @@ def worker_main(req: CellRequest, queue: Any) -> None:
 
     try:
         queue.put(('done', run_request(req, progress)))
-    except (PointsError, SynthesisError, ValueError) as exc:
+    except (PointsError, GeometryError, SynthesisError, ValueError) as exc:
         queue.put(('error', f'{type(exc).__name__}: {exc}'))
     except Exception as exc:  # reported to the caller, never lost
         queue.put(('error', f'internal error {type(exc).__name__}: {exc}; {traceback.format_exc(limit=3)}'))

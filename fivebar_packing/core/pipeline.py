@@ -259,7 +259,7 @@ def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: 
     motion_s = settings.cycle_s - settings.total_dwell_s
     h = prof.initial_durations(y, winds, motion_s)
     if settings.optimise_timing:
-        h = prof.optimise_durations(knots, y, winds, motion_s, h)
+        h = prof.optimise_durations(knots, y, winds, motion_s, h, acc_cap=settings.acc_cap)
     tl = prof.make_timeline(h, knots)
     if settings.relax:
         # The path error at the points depends on the knot angles only, not on their times, so
@@ -270,7 +270,8 @@ def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: 
                                settings.rmse_target_mm, n_samples=720)
         y = fit.y
         if settings.optimise_timing:
-            tl = prof.make_timeline(prof.optimise_durations(knots, y, winds, motion_s, tl.h), knots)
+            tl = prof.make_timeline(prof.optimise_durations(knots, y, winds, motion_s, tl.h, acc_cap=settings.acc_cap),
+                                       knots)
     pieces: list[ChordPiece] = []
     locked = None
     if knots.stop_knots.size:

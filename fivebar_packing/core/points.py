@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .geometry import CellBounds
+from .geometry import CellBounds, CellGeometry, generate_path, load_geometry
 from .paths import shipped_config
 
 MIN_POINTS = 10
@@ -264,3 +264,12 @@ def default_points_file() -> Path:
         return shipped_config('desired_path.yaml')
     except FileNotFoundError as exc:
         raise PointsError(str(exc)) from None
+
+
+def path_from_geometry(geometry: CellGeometry | str | Path) -> DesiredPath:
+    """The desired path generated from a cell geometry (or its YAML file), with its crate
+    (GeometryError names a geometry that cannot work)."""
+    g = geometry if isinstance(geometry, CellGeometry) else load_geometry(geometry)
+    gen = generate_path(g)
+    src = str(geometry) if not isinstance(geometry, CellGeometry) else 'cell geometry'
+    return replace(build_path(gen.xy, gen.key, src, gen.place), cell=gen.bounds)

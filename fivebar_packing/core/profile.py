@@ -45,6 +45,9 @@ class ProfileSettings:
     rmse_target_mm: float = 0.70  # budget for the path RMSE over all points (paper: 0.74)
     optimise_timing: bool = True
     relax: bool = True
+    # Knot accelerations above this (rad/s^2 at this cycle time) are penalised in the timing: a
+    # softer cap than the servos' 40 rad/s^2, for the shape-preserving and chord pieces to use.
+    acc_cap: float | None = 30.0
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.cycle_s) or self.cycle_s <= 0:
@@ -399,7 +402,7 @@ MIN_SPEED_FRACTION = 0.2
 
 
 def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray,
-                 cycle_s: float) -> np.ndarray:
+                 cycle_s: float, acc_cap: float | None = None) -> np.ndarray:
     """Smoothness cost for a batch of step times h (B, K): exact integrals per cubic piece.
 
     var(omega) = (1/T) int theta'^2 dt - (wind/T)^2 and var(alpha) = (1/T) int theta''^2 dt (the
@@ -426,11 +429,15 @@ def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.nd
     floor = MIN_SPEED_FRACTION * np.abs(delta)[None, ..., None] / hh[..., None]
     short = np.minimum(v - floor, 0.0) * mask[None]
     cost += REVERSAL_PENALTY * (short**2).sum(axis=(1, 2, 3)) / vs**2
+    if acc_cap is not None:
+        # A cubic's acceleration is linear on each piece: its peaks are the knot moments.
+        over = np.maximum(np.maximum(np.abs(m0), np.abs(m1)) - acc_cap, 0.0)
+        cost += REVERSAL_PENALTY * (over**2).sum(axis=(1, 2)) / as_**2
     return cost
 
 
 def optimise_durations(knots: Knots, y: np.ndarray, winds: tuple[float, float], motion_s: float,
-                       h0: np.ndarray, maxiter: int = 300) -> np.ndarray:
+                       h0: np.ndarray, maxiter: int = 300, acc_cap: float | None = None) -> np.ndarray:
     """Knot step times that minimise the smoothness cost (softmax-parametrised, sum fixed).
 
     The gradient is a forward difference evaluated as one batch of moment solves.
@@ -449,7 +456,7 @@ def optimise_durations(knots: Knots, y: np.ndarray, winds: tuple[float, float], 
 
     def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
         zb = np.vstack([z, z + eps * np.eye(K)])
-        c = timing_costs(knots, layout, durations(zb), delta, w, cycle_s)
+        c = timing_costs(knots, layout, durations(zb), delta, w, cycle_s, acc_cap)
         return float(c[0]), (c[1:] - c[0]) / eps
 
     res = minimize(fun, z0, jac=True, method='L-BFGS-B', bounds=[(zi - 4.0, zi + 4.0) for zi in z0],

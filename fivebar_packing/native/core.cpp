@@ -597,8 +597,10 @@ struct Core::Impl {
           break;
         case Command::ENABLE:
           if (snap.state != State::INIT) {
-            fmt(t, sizeof t, "enable: %s", snap.state == State::FAULT ? "in fault: recover instead"
-                                            : snap.state == State::CLOSED ? "closed" : "already enabled");
+            if (snap.state == State::FAULT)  // e.g. a drive's EMCY before the walk: say whose, and why
+              fmt(t, sizeof t, "enable: in fault: %s", snap.reason);
+            else
+              fmt(t, sizeof t, "enable: %s", snap.state == State::CLOSED ? "closed" : "already enabled");
             complete(snap.state == State::READY || snap.state == State::FOLLOWING, t);
           } else if (!snap.cyclic) {
             complete(false, "enable: cyclic not started");

@@ -65,11 +65,12 @@ AXES = ('crank_ab', 'crank_fe')  # parameter prefixes of the two drives
 class CanBridgeNode(Node):
     def __init__(self, **kwargs: Any):
         super().__init__('can_bridge_node', namespace='fivebar', **kwargs)
-        prm.str_param(self, 'interface', 'virtual', 'python-can interface: virtual (simulation) or socketcan',
+        prm.str_param(self, 'interface', 'virtual', 'virtual (simulated drives) or socketcan (a real cell)',
                       read_only=True)
-        prm.str_param(self, 'channel', 'can0', 'CAN channel (socketcan: can0)', read_only=True)
+        prm.str_param(self, 'channel', 'can0', 'CAN channel (socketcan: can0; virtual: a name in the CAN log)',
+                      read_only=True)
         prm.int_param(self, 'bitrate', 1_000_000, 10_000, 1_000_000, 'bus bitrate, bit/s', read_only=True)
-        prm.bool_param(self, 'simulate', True, 'simulated drives on the virtual bus, in the CAN loop process',
+        prm.bool_param(self, 'simulate', True, "simulated drives on the motor core's in-process bus",
                        read_only=True)
         prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'SYNC rate, Hz', read_only=True)
         for axis, node_id, direction in (('crank_ab', 1, 1), ('crank_fe', 2, 1)):

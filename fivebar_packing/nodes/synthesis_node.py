@@ -35,7 +35,8 @@ from trajectory_msgs.msg import JointTrajectory
 from ..core import cell
 from ..core.motion import JOINTS, LimitError
 from ..core.paths import shipped_config
-from ..core.points import PointsError, load_points
+from ..core.geometry import GeometryError
+from ..core.points import PointsError, load_points, path_from_geometry
 from ..core.scene import path_doc
 from ..ros import params as prm
 from ..ros.convert import json_msg, profile_to_msg
@@ -52,6 +53,7 @@ class SynthesisParams:
     """The node's parameters, read once after each accepted change."""
 
     points_file: str
+    geometry_file: str
     population: int
     generations: int
     seed: int
@@ -67,7 +69,7 @@ class SynthesisParams:
 
     def request(self) -> cell.CellRequest:
         return cell.CellRequest(
-            points_file=self.points_file, population=self.population, generations=self.generations, seed=self.seed,
+            points_file=self.points_file, geometry_file=self.geometry_file, population=self.population, generations=self.generations, seed=self.seed,
             cycle_s=self.cycle_s, dwell_p_s=self.dwell_p_s, dwell_m_s=self.dwell_m_s, dwell_n_s=self.dwell_n_s,
             max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk)
 
@@ -106,6 +108,8 @@ class SynthesisNode(Node):
     def __init__(self, **kwargs: Any):
         super().__init__('synthesis_node', namespace='fivebar', **kwargs)
         prm.str_param(self, 'points_file', '', "desired path (.yaml or .csv); '' = the shipped Table 2")
+        prm.str_param(self, 'geometry_file', '', "cell geometry (.yaml, like config/cell_geometry.yaml): "
+                      "resynthesize makes the path from it, then the mechanism; '' = use points_file")
         prm.int_param(self, 'population', 100, 4, 5000, 'NSGA-II population')
         prm.int_param(self, 'generations', 100, 1, 100000, 'NSGA-II generations per stage')
         prm.int_param(self, 'seed', 1, 0, 2**31 - 1, 'optimiser seed (runs repeat exactly)')
@@ -149,10 +153,19 @@ class SynthesisNode(Node):
                     prm.parse_cycle(p.value)
                 elif p.name == 'points_file' and p.value:
                     load_points(p.value)
+                elif p.name == 'geometry_file' and p.value:
+                    path_from_geometry(p.value)  # the geometry must give a path, or the reason why not
                 elif p.name == 'state_dir' and not p.value:
                     raise ValueError('state_dir must not be empty')
-            except (ValueError, PointsError) as exc:
+            except (ValueError, PointsError, GeometryError) as exc:
                 return SetParametersResult(successful=False, reason=f'{p.name}: {exc}')
+        new = {p.name: p.value for p in changes if p.name in ('points_file', 'geometry_file')}
+        if new and hasattr(self, 'params'):
+            pts = new.get('points_file', self.params.points_file)
+            geo = new.get('geometry_file', self.params.geometry_file)
+            if pts and geo:
+                return SetParametersResult(successful=False, reason='points_file and geometry_file are both set: '
+                                           'the path comes from one of them; clear the other in the same call')
         dwell = {p.name: p.value for p in changes if p.name.startswith('dwell_')}
         current = self.params if hasattr(self, 'params') else None
         if current is not None:
@@ -168,7 +181,7 @@ class SynthesisNode(Node):
         return SetParametersResult(successful=True)
 
     def _read_parameters(self) -> None:
-        v = prm.values(self, ['points_file', 'population', 'generations', 'seed', 'cycle_s', 'dwell_p_s', 'dwell_m_s',
+        v = prm.values(self, ['points_file', 'geometry_file', 'population', 'generations', 'seed', 'cycle_s', 'dwell_p_s', 'dwell_m_s',
                             'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk', 'state_dir', 'joint_names'])
         v['cycle_s'] = prm.parse_cycle(v['cycle_s'])
         v['joint_names'] = tuple(v['joint_names'])
