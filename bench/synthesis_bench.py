@@ -9,6 +9,13 @@ Then the vectorised stages as population and generations grow.
 Prints a table and writes bench/results/synthesis.json.
 
   .venv/bin/python bench/synthesis_bench.py [--repeat N]
+  .venv/bin/python bench/synthesis_bench.py --layouts [--layout-dir DIR]
+
+--layouts: the path family instead. `fivebar-synth run`'s synthesis (cell profile with stops,
+every requirement checked) on Table 2, on every CSV of --layout-dir (default /work/shared/layouts)
+and on the generated geometries of test/test_cell_path.py, each timed in this one process with
+its ratio to Table 2's time (the issue's limit: 1.5) and whether every requirement is met. Stored
+under "layouts" in bench/results/synthesis.json (the other rows are kept).
 """
 
 from __future__ import annotations
@@ -88,10 +95,50 @@ def two_stages(path, synth, elementwise: bool) -> tuple[float, float]:
     return time.perf_counter() - t0, timer.seconds
 
 
+def layouts(layout_dir: Path) -> list[dict]:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from fivebar_packing.core.geometry import CellGeometry
+    from fivebar_packing.core.points import path_from_geometry
+    from test.test_cell_path import GENERATED
+
+    cases = [('Table 2 (default)', load_points(default_points_file()))]
+    cases += [(f.stem, load_points(f)) for f in sorted(layout_dir.glob('*.csv'))]
+    cases += [('generated: default geometry', path_from_geometry(CellGeometry()))]
+    cases += [(f'generated: {k}', path_from_geometry(CellGeometry(**v))) for k, v in sorted(GENERATED.items())]
+    synth = SynthesisSettings()
+    prof = ProfileSettings(stop_points=True)  # as fivebar-synth run
+    rows = []
+    for name, path in cases:
+        t0 = time.perf_counter()
+        try:
+            res = synthesize(path, synth, prof)
+            met, unmet = bool(res.metrics['requirements_met']), list(res.metrics['requirement_failures'])
+        except Exception as exc:  # a layout with no feasible mechanism is a row, not the end
+            met, unmet = False, [f'{type(exc).__name__}: {exc}']
+        wall = time.perf_counter() - t0
+        rows.append(dict(case=name, wall_s=wall, ratio=wall / rows[0]['wall_s'] if rows else 1.0,
+                         requirements_met=met, unmet=unmet))
+        print(f"| {name} | {wall:.1f} | {rows[-1]['ratio']:.2f} | {'yes' if met else 'NO: ' + '; '.join(unmet)} |",
+              flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument('--repeat', type=int, default=3)
+    ap.add_argument('--layouts', action='store_true', help='time the path family instead')
+    ap.add_argument('--layout-dir', type=Path, default=Path('/work/shared/layouts'))
     args = ap.parse_args()
+    if args.layouts:
+        out = Path(__file__).with_name('results') / 'synthesis.json'
+        doc = json.loads(out.read_text()) if out.is_file() else {}
+        print('| layout | wall (s) | ratio to Table 2 | requirements met |\n|---|---|---|---|')
+        doc['layouts'] = dict(machine=platform.platform(), rows=layouts(args.layout_dir))
+        out.parent.mkdir(exist_ok=True)
+        out.write_text(json.dumps(doc, indent=1))
+        return
     path = load_points(default_points_file())
     rows = []
     synth = SynthesisSettings()
@@ -117,8 +164,11 @@ def main() -> None:
               f"{r.get('evaluate_speedup', nan):.0f}x |".replace('nan', '-').replace('-x', '-'))
     out = Path(__file__).with_name('results')
     out.mkdir(exist_ok=True)
-    (out / 'synthesis.json').write_text(json.dumps(dict(machine=platform.platform(), python=platform.python_version(),
-                                                         rows=rows), indent=1))
+    old = json.loads((out / 'synthesis.json').read_text()) if (out / 'synthesis.json').is_file() else {}
+    doc = dict(machine=platform.platform(), python=platform.python_version(), rows=rows)
+    if 'layouts' in old:
+        doc['layouts'] = old['layouts']
+    (out / 'synthesis.json').write_text(json.dumps(doc, indent=1))
 
 
 def _timed(fn) -> float:

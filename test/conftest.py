@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import pytest
 
 _SLOW_RUN: dict[str, float] = {}  # node id -> seconds (set-up, call and teardown)
+_SLOW_SETUP: dict[str, float] = {}  # set-up times of slow tests not (yet) run
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -20,11 +21,20 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     outcome = yield
     if item.get_closest_marker('slow') is not None:
         report = outcome.get_result()
-        _SLOW_RUN[item.nodeid] = _SLOW_RUN.get(item.nodeid, 0.0) + report.duration
+        if report.when == 'call' or item.nodeid in _SLOW_RUN:  # ran (not skipped or failed at set-up)
+            _SLOW_RUN[item.nodeid] = _SLOW_RUN.get(item.nodeid, 0.0) + report.duration
+        elif report.when == 'setup':
+            _SLOW_SETUP[item.nodeid] = report.duration
+        if report.when == 'call':
+            _SLOW_RUN[item.nodeid] += _SLOW_SETUP.pop(item.nodeid, 0.0)
 
 
-def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
-    """One line at the end: which slow tests ran, and how long each took."""
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The last line of the run, after pytest's own summary: which slow tests ran, and how long
+    each took (set-up, call and teardown)."""
+    terminalreporter = config.pluginmanager.get_plugin('terminalreporter')
+    if terminalreporter is None:
+        return
     if _SLOW_RUN:
         ran = ', '.join(f'{name} {s:.0f} s' for name, s in _SLOW_RUN.items())
         line = f'slow tests run ({len(_SLOW_RUN)}, {sum(_SLOW_RUN.values()):.0f} s): {ran}'

@@ -85,11 +85,19 @@ def test_bad_points_files_exit_2(tmp_path, capsys):
     assert not (tmp_path / 'o').exists()  # nothing written on bad input
 
 
+def _rc_matches_requirements(rc, doc):
+    # A run this small may miss the cell's requirements: then it exits 3 (result.json still
+    # written, the unmet ones recorded), otherwise 0.
+    assert rc == (0 if doc['requirements']['met'] else 3)
+    assert bool(doc['requirements']['unmet']) == (rc == 3)
+
+
 def test_smoothness_limit_can_be_switched_off(tmp_path):
     out = tmp_path / 'o'
-    assert main(['run', '--out', str(out), '--pop', '20', '--gens', '5', '--vel-std-limit', 'none', '--quiet',
-                 '--no-plots']) == 0
+    rc = main(['run', '--out', str(out), '--pop', '20', '--gens', '5', '--vel-std-limit', 'none', '--quiet',
+               '--no-plots'])
     doc = json.loads((out / 'result.json').read_text())
+    _rc_matches_requirements(rc, doc)
     assert doc['settings']['synthesis']['vel_std_limit'] is None
 
 
@@ -120,7 +128,7 @@ def test_option_fuzz_never_tracebacks(argv, capsys, tmp_path_factory):
         rc = exc.code
     err = capsys.readouterr().err
     assert 'Traceback' not in err
-    assert rc in (0, 2)
+    assert rc in (0, 2, 3)
 
 
 REQUIRED = {'mechanism', 'stage1', 'stage2', 'profile', 'points', 'metrics'}
@@ -128,8 +136,9 @@ REQUIRED = {'mechanism', 'stage1', 'stage2', 'profile', 'points', 'metrics'}
 
 def test_quick_run_writes_result_json_and_plots(tmp_path):
     out = tmp_path / 'out'
-    assert main(['run', '--out', str(out), '--pop', '24', '--gens', '10', '--quiet']) == 0
+    rc = main(['run', '--out', str(out), '--pop', '24', '--gens', '10', '--quiet'])
     doc = json.loads((out / 'result.json').read_text())
+    _rc_matches_requirements(rc, doc)
     assert REQUIRED <= set(doc)
     assert set(doc['mechanism']) >= {'xA', 'yA', 'L1', 'L2', 'L3', 'L4', 'L5', 'L6', 'alpha', 'beta'}
     for st_ in ('stage1', 'stage2'):
@@ -201,7 +210,9 @@ def test_default_run_meets_the_paper_and_beats_it(tmp_path):
     m = doc['mechanism']
     total = sum(m[k] for k in ('L1', 'L2', 'L3', 'L4', 'L5', 'L6'))
     assert total < paper.TOTAL_LENGTH_MM
+    assert doc['requirements']['met'] and all(c['met'] for c in doc['requirements']['checks'])
     for crank in ('theta1', 'theta5'):
-        stats = doc['metrics']['crank_at_paper_timing'][crank]
+        # Tables 9 and 10 describe a profile that never stops: compared on the paper-style one.
+        stats = doc['metrics']['paper_style']['crank_at_paper_timing'][crank]
         assert stats['vel_std'] <= paper.TABLE9['gra_c'][2]
         assert stats['acc_std'] <= paper.TABLE10['gra_c'][2]

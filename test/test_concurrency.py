@@ -34,12 +34,12 @@ def test_resynthesis_in_a_tight_loop_leaves_the_cycle_going(tmp_path, monkeypatc
     out = ''
     try:
         client = probe.node.create_client(Trigger, '/fivebar/synthesis/resynthesize')
-        cell = subprocess.Popen([str(BIN / 'packing_cell'), '--plain', '--log-dir', str(tmp_path / 'logs'),
-                                 '--ros-args', '-p', f'can_log_file:={tmp_path / "can.log"}',
-                                 '-p', f'state_dir:={tmp_path / "state"}', '-p', 'population:=40',
-                                 '-p', 'generations:=30'],
-                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
+        with (tmp_path / 'cell.out').open('w') as f:  # a file: a pipe nobody reads fills and blocks the cell
+            cell = subprocess.Popen([str(BIN / 'packing_cell'), '--plain', '--log-dir', str(tmp_path / 'logs'),
+                                     '--ros-args', '-p', f'can_log_file:={tmp_path / "can.log"}',
+                                     '-p', f'state_dir:={tmp_path / "state"}', '-p', 'population:=40',
+                                     '-p', 'generations:=30'],
+                                    env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             probe.wait(lambda r: len(r.events) >= 2, 120.0, 'cycling')
             assert client.wait_for_service(timeout_sec=30.0)
@@ -59,7 +59,7 @@ def test_resynthesis_in_a_tight_loop_leaves_the_cycle_going(tmp_path, monkeypatc
             probe.wait(lambda r: len(r.events) >= n_before + n_during + 4, 120.0, 'cycling after resynthesis')
         finally:
             stop_process(cell, timeout=60.0)
-            out = cell.stdout.read() if cell.stdout else ''
+            out = (tmp_path / 'cell.out').read_text()
         time.sleep(0.5)
         events = [e for _, e in probe.rec.events]
         states = [s for _, s in probe.rec.states]
@@ -85,6 +85,9 @@ def test_resynthesis_in_a_tight_loop_leaves_the_cycle_going(tmp_path, monkeypatc
     placed = sum(e.startswith('place') for e in events)
     last = out.strip().splitlines()[-1]
     assert last.startswith(f'packing_cell: interrupted after {placed // 2} cycles, {placed} packages placed'), last
-    assert max(s['packages_placed'] for s in states) == placed, (states[-1], placed)
+    # trajectory_node's own count, as packing_cell read it once the stop was holding (this probe's
+    # last cycle_state may be older: the node goes right after)
+    assert f"(trajectory_node's cycle_state: {placed // 2} cycles, {placed} packages)" in last, last
+    assert max(s['packages_placed'] for s in states) <= placed, (states[-1], placed)
     logs = (tmp_path / 'logs' / 'trajectory_node.log').read_text()
     assert 'taken at the next cycle boundary at P' in logs

@@ -22,13 +22,13 @@ LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, relia
 @pytest.fixture
 def cell(tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    procs = [
-        subprocess.Popen([str(BIN / 'synthesis_node'), '--ros-args', '-p', f'state_dir:={tmp_path / "state"}'],
-                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True),
-        subprocess.Popen([str(BIN / 'trajectory_node')], env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True),
-    ]
-    try:
+    procs = []
+    try:  # stopped (and their children: the synthesis worker) even when a start or the test fails
+        for cmd in ([str(BIN / 'synthesis_node'), '--ros-args', '-p', f'state_dir:={tmp_path / "state"}'],
+                    [str(BIN / 'trajectory_node')]):
+            # to files, not pipes: a pipe nobody reads fills and blocks a node's logging
+            with (tmp_path / f'{Path(cmd[0]).name}.log').open('w') as log:
+                procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
         with outside_client(env['ROS_DOMAIN_ID']) as client:
             yield client
     finally:

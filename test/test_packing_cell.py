@@ -115,7 +115,10 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
     assert "node exit codes {'trajectory_node': 0, 'can_bridge_node': 0, 'synthesis_node': 0}" in last, last
     # counters exact: the six places seen once each, and the node's own count the same
     assert sum(e.startswith('place') for e in events) == 6, events
-    assert max(st['packages_placed'] for st in states) == 6 and max(st['cycles'] for st in states) == 3, states[-1:]
+    # trajectory_node's count as packing_cell read it, holding after the stop (this client's last
+    # cycle_state may be older: the node goes right after)
+    assert "(trajectory_node's cycle_state: 3 cycles, 6 packages)" in last, last
+    assert states and max(st['packages_placed'] for st in states) <= 6, states[-1:]
     _check_order(events, ' 0 stream-stall recoveries' in last)
     # the drives moved: fed-back velocities, and the bridge's diagnostics said OK while it ran
     assert np.abs([j.velocity for j in joints]).max() > 0
@@ -137,16 +140,18 @@ def test_ctrl_c_stops_the_cell_and_the_can_log_ends_disabled(tmp_path, client):
     node, ex = client(env['ROS_DOMAIN_ID'])
     events = []
     node.create_subscription(String, '/fivebar/cycle_event', lambda m: events.append(m.data), 50)
-    cell = subprocess.Popen([str(BIN / 'packing_cell'), *_cell_args(tmp_path)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    out = ''
+    cell_out = tmp_path / 'cell.out'
+    with cell_out.open('w') as f:
+        cell = subprocess.Popen([str(BIN / 'packing_cell'), *_cell_args(tmp_path)], env=env, stdout=f,
+                                stderr=subprocess.STDOUT, start_new_session=True)
     try:
         assert spin_for(ex, 120.0, lambda: len(events) >= 2), f'no cycle events: {events}\n' + _logs(tmp_path)
         cell.send_signal(signal.SIGINT)  # Ctrl-C: to packing_cell alone, as a terminal's would
         # a generous deadline: only a hang fails it (the stop is timed in bench/)
-        out, _ = cell.communicate(timeout=60)
+        cell.wait(timeout=60)
     finally:
         stop_process(cell, timeout=10.0)
+    out = cell_out.read_text()
     assert cell.returncode == 0, _logs(tmp_path, out)
     last = out.strip().splitlines()[-1]
     assert last.startswith('packing_cell: interrupted after'), last

@@ -46,6 +46,10 @@ LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, relia
 # The keys of the state that the node publishes as /fivebar/mechanism (it may add more).
 PUBLISHED = ('source', 'mechanism', 'cycle_s', 'packages_per_minute', 'metrics')
 SMALL = ('population:=16', 'generations:=4')  # a resynthesis of a few seconds
+# Runs this small may miss the cell's requirements (then the node keeps the last good result,
+# test_nodes checks that); these kill tests need resyntheses that succeed, and these seeds do at
+# 16 x 4 (measured with core.cell.run_request; seeds 4, 5, 7, 8, 9 do not).
+SEEDS = (1, 2, 3, 6, 10, 13, 14)
 
 # Test-only interposer: stop the process inside save_state, write a marker file, and wait there
 # to be killed. FIVEBAR_TEST_STALL=dump: half the document is written and flushed to the
@@ -223,7 +227,7 @@ def test_sigkill_mid_resynthesis_restarts_on_the_last_good_result(tmp_path):
         c = Cell(node, ex)
         # 1. The first start has no state: the paper's mechanism. One resynthesis: state A.
         log = logs / '0-first.log'
-        with _synthesis_node(state_dir, log, *SMALL, 'seed:=1') as proc:
+        with _synthesis_node(state_dir, log, *SMALL, f'seed:={SEEDS[0]}') as proc:
             assert c.started(proc, log)['source'] == 'paper Table 11'
             fut = c.resynthesize()
             assert spin_for(ex, 120.0, fut.done), 'resynthesis took over 120 s'
@@ -254,7 +258,7 @@ def test_sigkill_mid_resynthesis_restarts_on_the_last_good_result(tmp_path):
         for i, (name, when, stall, strict) in enumerate(moments, start=1):
             log = logs / f'{i}-kill.log'
             marker = log.with_suffix('.stalled')
-            with _synthesis_node(state_dir, log, *SMALL, f'seed:={i + 1}', stall=stall) as proc:
+            with _synthesis_node(state_dir, log, *SMALL, f'seed:={SEEDS[i]}', stall=stall) as proc:
                 _check_restart(c, proc, log, state_dir, good_pub)
                 before = _temps(state_dir)
                 fut = c.resynthesize()

@@ -103,6 +103,6 @@ def test_unmet_requirements_exit_3_and_are_recorded(tmp_path, capsys):
 
 
 def test_the_cell_refuses_a_result_that_misses_the_requirements():
-    with pytest.raises(SynthesisError, match='requirements not met: .*servo limit'):
+    with pytest.raises(SynthesisError, match=r'requirements not met: .*servo limit'):
         run_request(CellRequest(population=20, generations=5, cycle_s=1.0, dwell_p_s=0.0, dwell_m_s=0.0,
                                 dwell_n_s=0.0))

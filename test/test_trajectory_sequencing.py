@@ -171,7 +171,9 @@ def test_a_double_cycle_then_the_next_pick_with_suction_and_counters(sim, raw_pr
     assert np.abs(vel[~held]).max() > 0
     pick2 = [t for t, raw in s.events.items][4]
     place_n = [t for t, raw in s.events.items][3]
-    assert pick2 - place_n == pytest.approx(7.106889479995629 - 5.39064196951962, abs=2 * PERIOD)
+    prof = s.node.seq.profile
+    t_place_n = next(ev.t for ev in prof.events if ev.name == 'place:N')
+    assert pick2 - place_n == pytest.approx(prof.cycle_s - t_place_n, abs=2 * PERIOD)
     # stamps: exactly one period apart, the stream's own clock
     assert np.allclose(np.diff(t), PERIOD)
 

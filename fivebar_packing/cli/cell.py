@@ -227,10 +227,12 @@ def main(argv: list[str] | None = None) -> int:
         interrupted = True
     finally:
         interrupted = interrupted or _STOP.is_set()
-        # Stop the motion first (jerk-limited, within the limits), then the nodes in order.
+        # Stop the motion first (jerk-limited, within the limits), then the nodes in order. The
+        # wait ends as soon as trajectory_node reports holding, whose cycle_state then carries the
+        # final counters of the last line; the deadline is for a busy host, not the usual case.
         if stop_client.service_is_ready() and not cell.exited():
             fut = stop_client.call_async(Trigger.Request())
-            end = time.monotonic() + 1.5
+            end = time.monotonic() + 5.0
             while time.monotonic() < end:
                 ex.spin_once(timeout_sec=0.02)
                 if fut.done() and monitor.snapshot()['state'] in ('holding', 'idle'):

@@ -90,3 +90,20 @@ def plot_path(res: dict[str, Any], rebuilt: np.ndarray, out: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, out / 'path.png')
+
+
+def plot_generated_path(generated: np.ndarray, key: np.ndarray, table2: np.ndarray, crate: tuple[float, float, float],
+                        title: str, out: Path) -> Path:
+    """A generated desired path against the paper's Table 2, with the crate (x0, x1, rim)."""
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    x0, x1, rim = crate
+    ax.fill_between([x0, x1], rim - 120, rim, color='0.85', label='crate (below the rim)')
+    ax.plot(*table2.T, 'o-', ms=3, lw=0.8, color='tab:gray', label='Table 2')
+    ax.plot(*generated.T, '.-', ms=4, lw=1.0, color='tab:blue', label='fivebar-synth path')
+    ax.plot(*generated[key].T, 'o', mfc='none', ms=7, color='tab:red', label='key points (generated)')
+    ax.set_aspect('equal')
+    ax.set_xlabel('x (mm)')
+    ax.set_ylabel('y (mm)')
+    ax.set_title(title)
+    ax.legend(loc='lower right', fontsize=8)
+    return _save(fig, out)

@@ -35,7 +35,7 @@ from ..core.geometry import (
     path_yaml,
 )
 from ..core.kinematics import forward
-from ..core.pipeline import synthesize, to_json
+from ..core.pipeline import profile_for_mechanism, synthesize, to_json
 from ..core.points import DesiredPath, PointsError, default_points_file, load_points
 from ..core.profile import ProfileSettings
 from ..core.synthesis import Stage1Choice, SynthesisError, SynthesisSettings, evaluate_stage1, evaluate_stage2
@@ -232,7 +232,7 @@ def _table(comp: dict[str, Any], res: dict[str, Any]) -> str:
     for k, u in (('L3', 'mm'), ('L4', 'mm'), ('L5', 'mm'), ('L6', 'mm'), ('alpha', 'rad'), ('beta', 'rad')):
         rows.append((f'  {k} ({u})', f'{t8[k]:.4f}', f'{m[k]:.4f}'))
     rows.append(('  L1+...+L6 (mm)', f"{comp['total_length']['paper']:.0f}", f"{comp['total_length']['ours']:.1f}"))
-    met = res['metrics']['crank_at_paper_timing']
+    met = res['metrics'].get('paper_style', res['metrics'])['crank_at_paper_timing']
     v9, a10 = paper.TABLE9['gra_c'], paper.TABLE10['gra_c']
     for crank in ('theta1', 'theta5'):
         st = met[crank]
@@ -244,7 +244,8 @@ def _table(comp: dict[str, Any], res: dict[str, Any]) -> str:
     dom = 'yes' if comp['fronts_dominate_paper'] else 'NO'
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = ['  '.join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
-    lines.append('(velocity/acceleration: lowest / highest / std at 6 s per pick-and-place, 12 s per double cycle)')
+    lines.append('(velocity/acceleration: lowest / highest / std at 6 s per pick-and-place, 12 s per double cycle, '
+                 'of the paper-style profile, which never stops; the cell profile stops at P, M and N)')
     lines.append(f'Our fronts weakly dominate every NSGA-II row of Tables 5 and 8 (our objectives): {dom}')
     return '\n'.join(lines)
 
@@ -276,6 +277,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         res = synthesize(path, synth, profile, progress=progress)
     elapsed = time.perf_counter() - t0
     doc = to_json(res)
+    # The paper's Tables 9 and 10 describe a profile that never stops; the cell's stops at P, M
+    # and N for vertical grasp and release. The comparison uses the paper-style profile of the
+    # same mechanism; the requirements are checked on the cell profile (metrics, requirements).
+    _, paper_style = profile_for_mechanism(path, res.mechanism, res.branch_ab, res.branch_fe,
+                                           ProfileSettings(cycle_s=args.cycle_s))
+    doc['metrics']['paper_style'] = {k: paper_style[k] for k in ('rmse_mm', 'reversals', 'crank_at_paper_timing')}
     comp = comparison(path, doc, synth)
     doc['comparison'] = comp
     doc['metrics']['synthesis_wall_s'] = elapsed

@@ -21,10 +21,10 @@ import numpy as np
 import yaml
 
 from . import profile as prof
+from .geometry import GeometryError
 from .kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from .motion import CycleEvent, CycleProfile, ServoLimits, check_profile
 from .pipeline import Requirements, cycle_profile, profile_for_mechanism, synthesize
-from .geometry import GeometryError
 from .points import DesiredPath, PointsError, default_points_file, load_points, path_from_geometry
 from .scene import path_doc
 from .synthesis import SynthesisError, SynthesisSettings

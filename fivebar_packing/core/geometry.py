@@ -141,7 +141,7 @@ def check_geometry(g: CellGeometry) -> None:
     if -half < g.pick_x_mm < g.crate_width_mm + half:
         raise GeometryError(f'pick_x_mm {g.pick_x_mm:g}: P must lie beside the crate, at least half a package '
                             f'({half:g} mm) beyond its walls (x < {-half:g} or x > {g.crate_width_mm + half:g})')
-    xp, yp = g.pick
+    yp = g.pick[1]
     need = max(yp, g.release_height_mm) + 2 * g.package_height_mm
     if g.lift_height_mm < need:
         raise GeometryError(f'lift_height_mm {g.lift_height_mm:g} is too low: the package must be carried at '

@@ -33,9 +33,9 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core import cell
+from ..core.geometry import GeometryError
 from ..core.motion import JOINTS, LimitError
 from ..core.paths import shipped_config
-from ..core.geometry import GeometryError
 from ..core.points import PointsError, load_points, path_from_geometry
 from ..core.scene import path_doc
 from ..ros import params as prm
@@ -69,7 +69,8 @@ class SynthesisParams:
 
     def request(self) -> cell.CellRequest:
         return cell.CellRequest(
-            points_file=self.points_file, geometry_file=self.geometry_file, population=self.population, generations=self.generations, seed=self.seed,
+            points_file=self.points_file, geometry_file=self.geometry_file, population=self.population,
+            generations=self.generations, seed=self.seed,
             cycle_s=self.cycle_s, dwell_p_s=self.dwell_p_s, dwell_m_s=self.dwell_m_s, dwell_n_s=self.dwell_n_s,
             max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk)
 
@@ -181,8 +182,9 @@ class SynthesisNode(Node):
         return SetParametersResult(successful=True)
 
     def _read_parameters(self) -> None:
-        v = prm.values(self, ['points_file', 'geometry_file', 'population', 'generations', 'seed', 'cycle_s', 'dwell_p_s', 'dwell_m_s',
-                            'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk', 'state_dir', 'joint_names'])
+        v = prm.values(self, ['points_file', 'geometry_file', 'population', 'generations', 'seed', 'cycle_s',
+                            'dwell_p_s', 'dwell_m_s', 'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk',
+                            'state_dir', 'joint_names'])
         v['cycle_s'] = prm.parse_cycle(v['cycle_s'])
         v['joint_names'] = tuple(v['joint_names'])
         self.params = SynthesisParams(**v)

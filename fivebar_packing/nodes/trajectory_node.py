@@ -476,8 +476,8 @@ class TrajectoryNode(Node):
                 raw = self._event_cdr.get(ev)
                 self.event_pub.publish(raw if raw is not None else String(data=ev))
                 self.suction_pub.publish(self._suction_cdr[self._carrying])
-        except Exception as exc:  # a context shut down under the thread
-            if self._running:
+        except Exception as exc:  # a context shut down under the thread (Ctrl-C): no error then
+            if self._running and self.context.ok():
                 self.get_logger().error(f'setpoint stream: {exc}')
             self._running = False
         return events

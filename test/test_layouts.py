@@ -1,0 +1,67 @@
+"""Other cells: each shared layout and generated geometry synthesises with every requirement met,
+checked from outside by forward kinematics of result.json at the dense profile's 1440 samples."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fivebar_packing.cli.synth import EXIT_REQUIREMENTS, main
+from fivebar_packing.core.geometry import CellGeometry, generate_path, path_yaml
+
+from .test_cell_path import GENERATED
+from .test_cli_synth import _independent_check
+
+SHARED = Path('/work/shared/layouts')
+KNOWN_GAP = pytest.mark.xfail(reason='known gap (README, Known limits): generated paths do not yet meet every '
+                                     'requirement on the dense profile (the conveyor clearance at P)', strict=False)
+CASES = [pytest.param(f'shared:{f.name}', id=f.stem) for f in sorted(SHARED.glob('*.csv'))]
+CASES += [pytest.param(f'generated:{k}', id=k, marks=KNOWN_GAP) for k in sorted(GENERATED)]
+
+
+def _points_file(case: str, tmp_path: Path) -> Path:
+    kind, name = case.split(':', 1)
+    if kind == 'shared':
+        return SHARED / name
+    g = CellGeometry(**GENERATED[name])
+    f = tmp_path / f'{name}.yaml'
+    f.write_text(path_yaml(g, generate_path(g)))
+    return f
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('case', CASES)
+def test_layout_meets_every_requirement(case, tmp_path):
+    if case.startswith('shared:') and not SHARED.is_dir():
+        pytest.skip('no shared layouts here')
+    pts = _points_file(case, tmp_path)
+    out = tmp_path / 'out'
+    rc = main(['run', '--out', str(out), '--points', str(pts), '--no-plots', '--quiet'])
+    doc = json.loads((out / 'result.json').read_text())
+    assert rc == 0, doc['requirements']['unmet']
+    assert all(c['met'] for c in doc['requirements']['checks'])
+    assert len(doc['profile']['t']) >= 720
+    chk = _independent_check(doc)
+    assert chk['assembles']
+    assert chk['key_max'] <= 0.05
+    assert chk['rmse'] <= 1.0
+    assert chk['rev1'] <= 4 and chk['rev5'] <= 4
+
+
+def test_an_infeasible_layout_exits_3_naming_what_is_unmet(tmp_path, capsys):
+    # Table 2 in a crate whose rim is 30 mm higher: M and N (y = 0) now lie below the rim, so the
+    # cup's dense path enters the crate, which the collision check names.
+    src = Path(__file__).resolve().parents[1] / 'config' / 'desired_path.yaml'
+    text = src.read_text() + 'cell: {crate_x0_mm: 0, crate_x1_mm: 365, rim_y_mm: 30}\n'
+    f = tmp_path / 'deep.yaml'
+    f.write_text(text)
+    rc = main(['run', '--out', str(tmp_path / 'o'), '--points', str(f), '--pop', '20', '--gens', '5',
+               '--no-plots', '--quiet'])
+    assert rc == EXIT_REQUIREMENTS
+    err = capsys.readouterr().err
+    assert "below the crate's rim" in err and 'Traceback' not in err
+    doc = json.loads((tmp_path / 'o' / 'result.json').read_text())
+    assert doc['requirements']['met'] is False
+    assert any(not c['met'] and c['name'] == 'collision_crate' for c in doc['requirements']['checks'])
+    assert np.isfinite([c['value'] for c in doc['requirements']['checks']]).all()
