@@ -109,8 +109,12 @@ def _ik(mech: Mechanism, target: np.ndarray, start: np.ndarray, iters: int = 40)
 class ChordPiece:
     """A step next to a stop on which the suction cup moves along the straight chord.
 
-    sigma(v) = (3 - lam) v^2 + (lam - 2) v^3 is the fraction of the chord covered, v the
-    fraction of the step's time counted from the stop: at rest at the stop, lam at the far end.
+    sigma(v) is the fraction of the chord covered, v the fraction of the step's time counted
+    from the stop; at rest at the stop, sigma'(1) = lam at the far end. power 2: sigma =
+    (3 - lam) v^2 + (lam - 2) v^3. power 4, where the stop is a singular pose of the linkage
+    (the cranks' angles grow as the square root of the distance from it, as at P when P is the
+    farthest point from pivot A and dyad AB-BC is stretched there): sigma = (5 - lam) v^4 +
+    (lam - 4) v^5, so that the cranks too start from rest.
     """
 
     step: int
@@ -120,12 +124,89 @@ class ChordPiece:
     th_stop: np.ndarray
     th_far: np.ndarray
     lam: float
+    power: int = 2
+
+
+def chord_law(pc: ChordPiece, v: np.ndarray) -> np.ndarray:
+    """sigma(v) of a chord piece (v in [0, 1], from the stop)."""
+    lam = pc.lam
+    if pc.power == 4:
+        return np.asarray((5 - lam) * v**4 + (lam - 4) * v**5)
+    return np.asarray((3 - lam) * v**2 + (lam - 2) * v**3)
+
+
+def _two_circle_angles(O: np.ndarray, T: np.ndarray, r_o: float, r_t: float) -> tuple[np.ndarray, np.ndarray,
+                                                                                         np.ndarray]:
+    """Angles at O of both points K with |OK| = r_o and |KT| = r_t, for tips T (m, 2): gamma
+    +/- kot (m, 2), and whether T is within reach (the singular poses, kot = 0, included)."""
+    d = T - O
+    dist = np.hypot(d[:, 0], d[:, 1])
+    with np.errstate(divide='ignore', invalid='ignore'):
+        cos_k = (r_o**2 + dist**2 - r_t**2) / (2.0 * r_o * dist)
+    ok = np.isfinite(cos_k) & (np.abs(cos_k) <= 1.0 + 1e-9)
+    kot = np.arccos(np.clip(cos_k, -1.0, 1.0))
+    gamma = np.arctan2(d[:, 1], d[:, 0])
+    return np.stack([gamma + kot, gamma - kot], axis=1), ok, dist
+
+
+def chord_ik(mech: Mechanism, c_stop: np.ndarray, c_far: np.ndarray, th_stop: np.ndarray, th_far: np.ndarray,
+             sigma: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Crank angles (2, m) that put C at c_stop + sigma (c_far - c_stop), sigma in [0, 1].
+
+    Closed-form inverse kinematics (both dyads, every branch), followed by continuation from the
+    far end (th_far) to the stop: at each step the branch nearest the previous angles, which
+    also carries the motion through a singular pose at the stop, where Newton's method cannot.
+    ok is False where a point is out of reach, the linkage would jump, or the continuation does
+    not end on th_stop.
+    """
+    s_req = np.clip(np.asarray(sigma, dtype=float), 0.0, 1.0)
+    grid = np.unique(np.concatenate([np.linspace(0.0, 1.0, 401), s_req]))[::-1]  # 1 -> 0
+    T = c_stop[None] + grid[:, None] * (c_far - c_stop)[None]
+    th1c, ok1, _ = _two_circle_angles(mech.A, T, mech.L1, mech.L2)
+    cands = []
+    oks = []
+    for b in range(2):
+        th1 = th1c[:, b]
+        B = mech.A + mech.L1 * np.column_stack([np.cos(th1), np.sin(th1)])
+        th3 = np.arctan2(T[:, 1] - B[:, 1], T[:, 0] - B[:, 0]) + mech.beta
+        D = B + mech.L3 * np.column_stack([np.cos(th3), np.sin(th3)])
+        th5c, ok5, _ = _two_circle_angles(mech.F, D, mech.L5, mech.L4)
+        for e in range(2):
+            th5 = th5c[:, e]
+            E = mech.F + mech.L5 * np.column_stack([np.cos(th5), np.sin(th5)])
+            be, bd = E - B, D - B
+            side = np.where(be[:, 0] * bd[:, 1] - be[:, 1] * bd[:, 0] >= 0, 1, -1)
+            dist = np.hypot(be[:, 0], be[:, 1])
+            asm = (dist > abs(mech.L3 - mech.L4)) & (dist < mech.L3 + mech.L4)
+            cands.append(np.stack([th1, th5], axis=1))
+            oks.append(ok1 & ok5 & asm & ((side == mech.assembly) | (np.abs(bd[:, 0] * be[:, 1] - bd[:, 1] * be[:, 0])
+                                                                   < 1e-9 * np.maximum(dist, 1.0) * mech.L3)))
+    cand = np.stack(cands, axis=1)  # (m, 4, 2)
+    valid = np.stack(oks, axis=1)  # (m, 4)
+    out = np.empty((grid.size, 2))
+    prev = th_far.astype(float).copy()
+    two_pi = 2 * np.pi
+    for i in range(grid.size):
+        if not valid[i].any():
+            return np.zeros((2, s_req.size)), False
+        c = cand[i] + two_pi * np.round((prev[None] - cand[i]) / two_pi)
+        jump = np.where(valid[i], np.abs(c - prev[None]).max(axis=1), np.inf)
+        j = int(np.argmin(jump))
+        if jump[j] > 0.25:
+            return np.zeros((2, s_req.size)), False
+        prev = c[j]
+        out[i] = prev
+    if np.abs(out[0] - th_far).max() > 1e-6 or np.abs(out[-1] - th_stop).max() > 1e-5:
+        return np.zeros((2, s_req.size)), False
+    idx = grid.size - 1 - np.searchsorted(grid[::-1], s_req)
+    return out[idx].T.copy(), True
+
+
+SINGULAR_PROBE = np.array([1e-3, 4e-3])  # sigma values where the growth from a stop is measured
 
 
 def _chord_angles(mech: Mechanism, pc: ChordPiece, sigma: np.ndarray) -> tuple[np.ndarray, bool]:
-    target = pc.c_stop[None] + sigma[:, None] * (pc.c_far - pc.c_stop)[None]
-    start = pc.th_stop[:, None] + sigma[None] * (pc.th_far - pc.th_stop)[:, None]
-    return _ik(mech, target, start)
+    return chord_ik(mech, pc.c_stop, pc.c_far, pc.th_stop, pc.th_far, sigma)
 
 
 def _chord_pieces(mech: Mechanism, knots: prof.Knots, tl: prof.Timeline, y: np.ndarray,
@@ -153,16 +234,22 @@ def _chord_pieces(mech: Mechanism, knots: prof.Knots, tl: prof.Timeline, y: np.n
             ends = forward(mech, np.array([th_stop[0], th_far[0]]), np.array([th_stop[1], th_far[1]])).C
             pc = ChordPiece(step=step, stop_first=stop_first, c_stop=ends[0], c_far=ends[1], th_stop=th_stop,
                             th_far=th_far, lam=0.0)
-            th, ok = _chord_angles(mech, pc, grid)
-            steps = np.diff(th, axis=1)
+            th, ok = _chord_angles(mech, pc, np.concatenate([grid, SINGULAR_PROBE]))
+            steps = np.diff(th[:, :grid.size], axis=1)
             if not ok or not ((steps >= -1e-12).all(axis=1) | (steps <= 1e-12).all(axis=1)).all():
                 continue
+            # How the angles grow from the stop: linearly in sigma at a regular pose, as its
+            # square root at a singular one (exponent 1/2), where a v^2 start would leave the
+            # cranks moving at the stop.
+            d_small = np.abs(th[:, -2:] - th_stop[:, None]).max(axis=0)
+            growth = float(np.log(max(d_small[1], 1e-300) / max(d_small[0], 1e-300)) / np.log(4.0))
+            power = 4 if growth < 0.8 else 2
             g = np.linalg.solve(_jacobian(mech, th_far[:1], th_far[1:])[0], pc.c_far - pc.c_stop)  # d theta / d sigma
             sgn = 1.0 if stop_first else -1.0
             gg = float(g @ g)
             lam = float(np.clip(sgn * tl.h[step] * float(w[:, far] @ g) / gg, 0.0, 3.0)) if gg > 0 else 0.0
             pieces.append(ChordPiece(step=step, stop_first=stop_first, c_stop=pc.c_stop, c_far=pc.c_far,
-                                     th_stop=th_stop, th_far=th_far, lam=lam))
+                                     th_stop=th_stop, th_far=th_far, lam=lam, power=power))
             locked[:, far] = sgn * g * lam / tl.h[step]
             locked[:, k] = 0.0
     return pieces, locked
@@ -221,9 +308,13 @@ def _clear_far_velocities(mech: Mechanism, knots: prof.Knots, tl: prof.Timeline,
 
 
 def _sample_chords(mech: Mechanism, tl: prof.Timeline, pieces: list[ChordPiece], samples: prof.Samples) -> prof.Samples:
-    """The dense samples with the chord pieces' motion in place of the cubic's."""
+    """The dense samples with the chord pieces' motion in place of the cubic's.
+
+    Velocity and acceleration are differences in time of the closed-form angles (a derivative
+    in sigma would not exist at a singular stop).
+    """
     th, om, al = samples.theta.copy(), samples.omega.copy(), samples.alpha.copy()
-    eps = 1e-3
+    dv = 1e-4
     for pc in pieces:
         h = float(tl.h[pc.step])
         t0 = float(tl.depart_t[pc.step])
@@ -232,20 +323,24 @@ def _sample_chords(mech: Mechanism, tl: prof.Timeline, pieces: list[ChordPiece],
             continue
         u = (samples.t[idx] - t0) / h
         v = u if pc.stop_first else 1.0 - u
-        lam = pc.lam
-        sig = (3 - lam) * v**2 + (lam - 2) * v**3
-        ds = (2 * (3 - lam) * v + 3 * (lam - 2) * v**2) * (1.0 if pc.stop_first else -1.0)
-        dds = 2 * (3 - lam) + 6 * (lam - 2) * v
-        a, ok_a = _chord_angles(mech, pc, sig)
-        lo, ok_l = _chord_angles(mech, pc, sig - eps)
-        hi, ok_h = _chord_angles(mech, pc, sig + eps)
-        if not (ok_a and ok_l and ok_h):
+        v_lo, v_hi = np.clip(v - dv, 0.0, 1.0), np.clip(v + dv, 0.0, 1.0)
+        sig = chord_law(pc, np.concatenate([v, v_lo, v_hi]))
+        ang, ok = _chord_angles(mech, pc, sig)
+        if not ok:
             continue
-        d1 = (hi - lo) / (2 * eps)
-        d2 = (hi - 2 * a + lo) / eps**2
+        m = v.size
+        a, lo, hi = ang[:, :m], ang[:, m:2 * m], ang[:, 2 * m:]
+        dl, dh = v - v_lo, v_hi - v
+        d1 = (hi - lo) / (dl + dh)
+        d2 = 2 * ((hi - a) / np.maximum(dh, 1e-300) - (a - lo) / np.maximum(dl, 1e-300)) / (dl + dh)
+        d2 = np.where((dl > 0) & (dh > 0), d2, np.nan)
+        if np.isnan(d2).any():  # at the ends of the piece: the neighbour's
+            good = np.flatnonzero(~np.isnan(d2[0]))
+            d2 = np.stack([np.interp(np.arange(m), good, d2[c, good]) for c in range(2)])
+        sgn = 1.0 if pc.stop_first else -1.0
         th[:, idx] = a
-        om[:, idx] = d1 * ds / h
-        al[:, idx] = d2 * (ds / h) ** 2 + d1 * dds / h**2
+        om[:, idx] = sgn * d1 / h
+        al[:, idx] = d2 / h**2
     return prof.Samples(t=samples.t, theta=th, omega=om, alpha=al)
 
 
