@@ -463,10 +463,13 @@ def test_tiny_real_runs_end_cleanly(files, capfd, tmp_path_factory, pop, gens, s
     _, err = capfd.readouterr()
     event(f'exit {rc}')
     assert 'Traceback' not in err and 'internal error' not in err
-    assert rc in (0, 2), err
-    if rc == 0:
+    assert rc in (0, 2, 3), err
+    if rc in (0, 3):  # 3: a result that misses a requirement, written and each one named
         doc = json.loads((out / 'result.json').read_text())
-        assert {'mechanism', 'metrics', 'profile'} <= set(doc)
+        assert {'mechanism', 'metrics', 'profile', 'requirements'} <= set(doc)
+        assert doc['requirements']['met'] == (rc == 0)
+        unmet = [x for x in err.splitlines() if 'requirement not met' in x]
+        assert len(unmet) == len(doc['requirements']['unmet']) and (rc == 0) == (not unmet), err
     else:
         lines = [x for x in err.splitlines() if not PROGRESS.fullmatch(x)]  # progress lines unless --quiet
         assert len(lines) == 1 and lines[0].startswith('fivebar-synth: error: '), err

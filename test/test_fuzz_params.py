@@ -96,7 +96,8 @@ def cell(tmp_path_factory):
                                      parameter_overrides=[Parameter('channel', value=f'fuzz_params_{os.getpid()}')]))
         probe = h.probe('param_fuzzer')
         wait_for(lambda: trajectory.seq.profile is not None, 60.0, 'trajectory_node got the crank profile')
-        wait_for(lambda: bridge.bridge.state == 'ready', 60.0, f'drives ready ({bridge.bridge.reason})')
+        # ready, and following as soon as trajectory_node's auto start reaches it: either will do
+        wait_for(lambda: bridge.bridge.state in ('ready', 'following'), 60.0, f'drives ready ({bridge.bridge.reason})')
     except BaseException:
         h.close()
         raise

@@ -14,10 +14,8 @@ from .test_cell_path import GENERATED
 from .test_cli_synth import _independent_check
 
 SHARED = Path('/work/shared/layouts')
-KNOWN_GAP = pytest.mark.xfail(reason='known gap (README, Known limits): generated paths do not yet meet every '
-                                     'requirement on the dense profile (the conveyor clearance at P)', strict=False)
 CASES = [pytest.param(f'shared:{f.name}', id=f.stem) for f in sorted(SHARED.glob('*.csv'))]
-CASES += [pytest.param(f'generated:{k}', id=k, marks=KNOWN_GAP) for k in sorted(GENERATED)]
+CASES += [pytest.param(f'generated:{k}', id=k) for k in sorted(GENERATED)]
 
 
 def _points_file(case: str, tmp_path: Path) -> Path:

@@ -106,3 +106,49 @@ def test_the_cell_refuses_a_result_that_misses_the_requirements():
     with pytest.raises(SynthesisError, match=r'requirements not met: .*servo limit'):
         run_request(CellRequest(population=20, generations=5, cycle_s=1.0, dwell_p_s=0.0, dwell_m_s=0.0,
                                 dwell_n_s=0.0))
+
+
+def _stretched_at_p():
+    """Table 2 with the paper's GRA-C pivot and links as synthesised: P is the farthest point
+    from A, so dyad AB-BC is stretched there (L1 + L2 = |AP|), a singular pose."""
+    from fivebar_packing.core import paper
+    from fivebar_packing.core.pipeline import _mechanism
+    from fivebar_packing.core.synthesis import (
+        Stage1Choice,
+        SynthesisSettings,
+        evaluate_stage1,
+        evaluate_stage2,
+    )
+
+    t5, t8 = paper.TABLE5['gra_c'], paper.TABLE8['gra_c']
+    synth = SynthesisSettings(vel_std_limit=None)
+    s1 = Stage1Choice.from_eval(evaluate_stage1(PATH, np.array([[t5['xA'], t5['yA']]]), synth), 0)
+    x2 = np.array([[t8['L3'], t8['L6'], t8['alpha'], t8['beta']]])
+    ev2 = evaluate_stage2(PATH, s1, x2, synth)
+    return _mechanism(s1, x2[0], ev2, 0), s1.theta1, ev2.theta5[0]
+
+
+def test_chords_at_a_singular_p_hold_the_cup_on_the_chord_and_start_the_cranks_from_rest():
+    from fivebar_packing.core.kinematics import forward
+    from fivebar_packing.core.pipeline import chord_ik, fit_profile
+
+    mech, th1, th5 = _stretched_at_p()
+    assert np.hypot(*(PATH.xy[0] - mech.A)) == pytest.approx(mech.L1 + mech.L2, abs=1e-9)
+    c_stop, c_far = PATH.xy[0], forward(mech, th1[1], th5[1]).C
+    sigma = np.linspace(0.0, 1.0, 301)
+    th, ok = chord_ik(mech, c_stop, c_far, np.array([th1[0], th5[0]]), np.array([th1[1], th5[1]]), sigma)
+    assert ok
+    c = forward(mech, th[0], th[1]).C
+    np.testing.assert_allclose(c, c_stop[None] + sigma[:, None] * (c_far - c_stop)[None], atol=1e-6)
+    # Singular: the angles grow as the square root of the distance along the chord.
+    d = np.abs(th[:, 1:3] - th[:, :1]).max(axis=0)
+    assert d[1] / d[0] == pytest.approx(np.sqrt(2.0), rel=0.05)
+    # The cell profile: on the pieces next to P the cup is on the chords (never below P), and
+    # the cranks leave P from rest.
+    cp = fit_profile(PATH, mech, th1, th5, prof.ProfileSettings(stop_points=True))
+    dense = forward(mech, cp.samples.theta[0], cp.samples.theta[1]).C
+    near = np.hypot(*(dense - PATH.xy[0]).T) < 30.0
+    assert dense[near, 1].min() >= PATH.xy[0, 1] - 1e-6
+    t = cp.samples.t
+    leave = (t > cp.timeline.depart_t[0]) & (t < cp.timeline.depart_t[0] + 0.05)
+    assert np.abs(cp.samples.omega[:, leave]).max() < 0.05 * np.abs(cp.samples.omega).max()

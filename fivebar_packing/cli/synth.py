@@ -6,8 +6,9 @@
   fivebar-synth animate --result DIR/result.json --out cycle.gif [--frames N] [--fps N] [--still FILE.png]
 
 Exit status: 0 done; 2 bad input (points or geometry file, option values, a geometry that cannot
-work), one line naming the problem; 3 (run) no candidate meets the requirements: result.json is
-written and records them, each unmet one is printed with its figure.
+work, points that no crank pivot in the search area can follow at all), one line naming the
+problem; 3 (run) no candidate meets the requirements, or no mechanism can serve the layout:
+result.json is written and records them, each unmet one is printed with its figure.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from ..core.geometry import (
     path_yaml,
 )
 from ..core.kinematics import forward
-from ..core.pipeline import profile_for_mechanism, synthesize, to_json
+from ..core.pipeline import InfeasibleLayoutError, profile_for_mechanism, synthesize, to_json
 from ..core.points import DesiredPath, PointsError, default_points_file, load_points
 from ..core.profile import ProfileSettings
 from ..core.synthesis import Stage1Choice, SynthesisError, SynthesisSettings, evaluate_stage1, evaluate_stage2
@@ -273,8 +274,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out: Path = args.out
     _check_out(out)
     t0 = time.perf_counter()
-    with _Progress(args.quiet) as progress:
-        res = synthesize(path, synth, profile, progress=progress)
+    try:
+        with _Progress(args.quiet) as progress:
+            res = synthesize(path, synth, profile, progress=progress)
+    except InfeasibleLayoutError as exc:
+        # Valid points that no mechanism of this kind can serve: what the user must change is
+        # the layout, not the input's form (exit 3, like unmet requirements; result.json says why).
+        text = f'no feasible mechanism for this layout ({exc})'
+        out.mkdir(parents=True, exist_ok=True)
+        doc_fail = dict(mechanism=None, metrics=dict(requirements_met=False, requirement_failures=[text]),
+                        requirements=dict(met=False, unmet=[text],
+                                          checks=[dict(name='feasible_mechanism', value=0.0, limit=1.0, unit='',
+                                                       met=False, text=text)]),
+                        synthesis_wall_s=time.perf_counter() - t0)
+        _atomic_write(out / 'result.json', json.dumps(doc_fail, indent=1))
+        print(f'{PROG}: requirement not met: {text}', file=sys.stderr)
+        return EXIT_REQUIREMENTS
     elapsed = time.perf_counter() - t0
     doc = to_json(res)
     # The paper's Tables 9 and 10 describe a profile that never stops; the cell's stops at P, M

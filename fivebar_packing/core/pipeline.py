@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -135,11 +136,11 @@ def chord_law(pc: ChordPiece, v: np.ndarray) -> np.ndarray:
     return np.asarray((3 - lam) * v**2 + (lam - 2) * v**3)
 
 
-def _two_circle_angles(O: np.ndarray, T: np.ndarray, r_o: float, r_t: float) -> tuple[np.ndarray, np.ndarray,
-                                                                                         np.ndarray]:
-    """Angles at O of both points K with |OK| = r_o and |KT| = r_t, for tips T (m, 2): gamma
-    +/- kot (m, 2), and whether T is within reach (the singular poses, kot = 0, included)."""
-    d = T - O
+def _two_circle_angles(pivot: np.ndarray, T: np.ndarray, r_o: float,
+                       r_t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Angles at the pivot O of both points K with |OK| = r_o and |KT| = r_t, for tips T (m, 2):
+    gamma +/- kot (m, 2), and whether T is within reach (the singular poses, kot = 0, included)."""
+    d = T - pivot
     dist = np.hypot(d[:, 0], d[:, 1])
     with np.errstate(divide='ignore', invalid='ignore'):
         cos_k = (r_o**2 + dist**2 - r_t**2) / (2.0 * r_o * dist)
@@ -244,10 +245,25 @@ def _chord_pieces(mech: Mechanism, knots: prof.Knots, tl: prof.Timeline, y: np.n
             d_small = np.abs(th[:, -2:] - th_stop[:, None]).max(axis=0)
             growth = float(np.log(max(d_small[1], 1e-300) / max(d_small[0], 1e-300)) / np.log(4.0))
             power = 4 if growth < 0.8 else 2
-            g = np.linalg.solve(_jacobian(mech, th_far[:1], th_far[1:])[0], pc.c_far - pc.c_stop)  # d theta / d sigma
+            try:  # d theta / d sigma at the far end
+                g = np.linalg.solve(_jacobian(mech, th_far[:1], th_far[1:])[0], pc.c_far - pc.c_stop)
+            except np.linalg.LinAlgError:
+                continue
             sgn = 1.0 if stop_first else -1.0
             gg = float(g @ g)
             lam = float(np.clip(sgn * tl.h[step] * float(w[:, far] @ g) / gg, 0.0, 3.0)) if gg > 0 else 0.0
+            # The far knot's velocities (sgn g lam / h) are kept by preserve_shape: the other step
+            # at that knot must still admit a monotone piece (Fritsch-Carlson: the step's own
+            # direction, at most three times its mean speed), or it would add reversals there.
+            nxt = far if stop_first else (far - 1) % K
+            dn, hn = delta[:, nxt], float(tl.h[nxt])
+            v_dir = sgn * g
+            if np.any((dn == 0) | (np.sign(v_dir) * np.sign(dn) < 0)):
+                lam = 0.0
+            else:
+                with np.errstate(divide='ignore'):
+                    cap = np.where(v_dir != 0, 3 * np.abs(dn) * tl.h[step] / (np.abs(v_dir) * hn), np.inf)
+                lam = float(min(lam, cap.min()))
             pieces.append(ChordPiece(step=step, stop_first=stop_first, c_stop=pc.c_stop, c_far=pc.c_far,
                                      th_stop=th_stop, th_far=th_far, lam=lam, power=power))
             locked[:, far] = sgn * g * lam / tl.h[step]
@@ -367,6 +383,7 @@ def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: 
         if settings.optimise_timing:
             tl = prof.make_timeline(prof.optimise_durations(knots, y, winds, motion_s, tl.h, acc_cap=settings.acc_cap),
                                        knots)
+    tl = prof.make_timeline(prof.snap_durations(tl.h, knots, settings.samples), knots)
     pieces: list[ChordPiece] = []
     locked = None
     if knots.stop_knots.size:
@@ -541,6 +558,11 @@ def requirement_failures(metrics: dict[str, Any], req: Requirements) -> list[str
     return [c['text'] for c in requirement_checks(metrics, req) if not c['met']]
 
 
+class InfeasibleLayoutError(SynthesisError):
+    """Stage 1 found pivots for the path, but no mechanism built on them meets the synthesis
+    constraints: the layout is valid input that this linkage cannot serve (exit 3, not 2)."""
+
+
 def _mechanism(s1: Stage1Choice, x2: np.ndarray, ev2: Any, j: int) -> Mechanism:
     L3, L6, alpha, beta = (float(v) for v in x2)
     return Mechanism(xA=s1.xA, yA=s1.yA, L1=s1.L1, L2=s1.L2, L3=L3, L4=float(ev2.L4[j]), L5=float(ev2.L5[j]),
@@ -568,7 +590,12 @@ def _stage2_pick(path: DesiredPath, s1: Stage1Choice, synth: SynthesisSettings, 
     best: dict[str, Any] | None = None
     for j in (int(j) for j in st2.gra.ranking[:max(1, req.stage2_tries)]):
         mech = _mechanism(s1, front2.X[j], ev2, j)
-        cp = fit_profile(path, mech, s1.theta1, ev2.theta5[j], profile_settings)
+        try:
+            cp = fit_profile(path, mech, s1.theta1, ev2.theta5[j], profile_settings)
+        except (np.linalg.LinAlgError, ValueError) as exc:  # a degenerate candidate: the next one
+            tried.append(dict(index=j, gc_index=float(st2.gra.gc_index[j]),
+                              failures=[f'no crank profile could be fitted ({exc})']))
+            continue
         metrics = verify(path, mech, cp)
         fails = requirement_failures(metrics, req)
         tried.append(dict(index=j, gc_index=float(st2.gra.gc_index[j]), failures=fails))
@@ -579,7 +606,8 @@ def _stage2_pick(path: DesiredPath, s1: Stage1Choice, synth: SynthesisSettings, 
                         branch=int(ev2.branch[j]))
         if not fails:
             break
-    assert best is not None
+    if best is None:
+        raise SynthesisError('profile: ' + '; '.join(f"#{t['index']}: {t['failures'][0]}" for t in tried))
     best['tried'] = tried
     return best
 
@@ -605,21 +633,35 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: pr
     ev1 = evaluate_stage1(path, front1.X, synth)
     first = st1.gra.best
     n = front1.X.shape[0]
-    order = [first]
     screen: list[dict[str, Any]] = []
-    if req.screen_candidates > 0 and not _screen_stage1(path, ev1, first, synth, req):
-        screen.append(dict(index=first, gc_index=float(st1.gra.gc_index[first]), feasible=False))
+
+    def stage1_order() -> Iterator[int]:
+        """The GRA-C pick (when a short stage 2 finds it feasible), then, only when needed,
+        stage-1 candidates spread along the front that a short stage 2 finds feasible, in G-C order."""
+        first_ok = req.screen_candidates <= 0 or _screen_stage1(path, ev1, first, synth, req)
+        if first_ok:
+            yield first
+        else:
+            screen.append(dict(index=first, gc_index=float(st1.gra.gc_index[first]), feasible=False))
+        if req.screen_candidates <= 0:
+            return
         picks = [int(i) for i in np.linspace(0, n - 1, req.screen_candidates).round()]
-        for k, i in enumerate(dict.fromkeys(i for i in picks if i != first)):
+        others = list(dict.fromkeys(i for i in picks if i != first))
+        for k, i in enumerate(others):
             screen.append(dict(index=i, gc_index=float(st1.gra.gc_index[i]),
                                feasible=_screen_stage1(path, ev1, i, synth, req)))
             if progress is not None:
-                progress('screen', k + 1, len(picks))
-        order = [r['index'] for r in sorted(screen, key=lambda r: -r['gc_index']) if r['feasible']] or [first]
+                progress('screen', k + 1, len(others))
+        feasible = [r['index'] for r in sorted(screen, key=lambda r: -r['gc_index'])
+                    if r['feasible'] and r['index'] != first]
+        yield from feasible
+        if not first_ok and not feasible:
+            yield first
+
     attempts: list[dict[str, Any]] = []
     result: dict[str, Any] | None = None
     i1 = first
-    for i in order[:max(1, req.stage1_tries)]:
+    for i in islice(stage1_order(), max(1, req.stage1_tries)):
         try:
             cand = _stage2_pick(path, Stage1Choice.from_eval(ev1, i), synth, profile_settings, req, progress)
         except SynthesisError as exc:
@@ -631,8 +673,16 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: pr
         if not cand['failures']:
             break
     if result is None:
-        raise SynthesisError('stage2: no feasible mechanism on any stage-1 candidate tried: '
-                             + '; '.join(f"#{a['index']}: {a['failures'][0]}" for a in attempts))
+        why = ('stage2: no feasible mechanism on any stage-1 candidate tried: '
+               + '; '.join(f"#{a['index']}: {a['failures'][0]}" for a in attempts))
+        if synth.vel_std_limit is not None and req.vel_std is None:
+            # The limit is the paper's smoothness figure on its own path (Table 9): a preference
+            # where the cell's requirements do not include it (a profile with stops). On another
+            # path it may admit nothing; then the synthesis runs again without it, and says so.
+            res = synthesize(path, replace(synth, vel_std_limit=None), profile_settings, progress, req)
+            sel = dict(res.metrics['selection'], vel_std_limit_lifted=dict(limit=synth.vel_std_limit, reason=why))
+            return replace(res, metrics=dict(res.metrics, selection=sel))
+        raise InfeasibleLayoutError(why)
     s1 = Stage1Choice.from_eval(ev1, i1)
     fails = result['failures']
     metrics = dict(result['metrics'], requirements_met=not fails, requirement_failures=fails,

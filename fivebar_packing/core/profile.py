@@ -134,6 +134,32 @@ def make_timeline(h: np.ndarray, knots: Knots) -> Timeline:
     return Timeline(h=h, knot_t=arrive, depart_t=depart, cycle_s=float(t))
 
 
+def snap_durations(h: np.ndarray, knots: Knots, n_samples: int) -> np.ndarray:
+    """Step times moved (by at most half a sample, plus what a dwell off the grid needs) so that
+    every arrival at a knot falls on the dense sampling grid of n_samples per cycle.
+
+    The dense profile then holds the exact knot angles at the points' times: reading it back by
+    interpolation costs nothing at the key points. Steps keep at least one sample; where that
+    cannot fit the cycle, h is returned unchanged.
+    """
+    dwell = knots.dwell_s
+    cycle = float(h.sum() + dwell.sum())
+    dt = cycle / n_samples
+    arrive = np.concatenate([[0.0], np.cumsum(dwell + h)])  # arrive[k + 1] = depart[k] + h[k]
+    out = np.empty_like(h)
+    t = 0.0
+    for k in range(h.size):
+        depart = t + dwell[k]
+        nxt = round(arrive[k + 1] / dt) * dt if k < h.size - 1 else cycle
+        if nxt - depart < dt:
+            nxt = np.ceil((depart + dt) / dt - 1e-9) * dt
+        out[k] = nxt - depart
+        t = nxt
+    if out[-1] < 0.5 * dt or abs(t - cycle) > 1e-9 * cycle or (out <= 0).any():
+        return h
+    return out
+
+
 @dataclass(frozen=True)
 class SplineLayout:
     """Which second-derivative unknowns ("moments") each knot step uses.
