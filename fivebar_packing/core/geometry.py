@@ -226,8 +226,16 @@ def generate_path(g: CellGeometry) -> GeneratedPath:
         # Both returns meet above the lift line's end, one package height lower (no package below
         # the cup any more), and come down to P along one path (item 4).
         ret_top = np.array([lift_end[0], g.lift_height_mm - ph])
-        leave_q = (ret_top - Q) / np.hypot(*(ret_top - Q))  # the empty cup heads straight for it
-        ret = np.vstack([_arc(np.array([Q, ret_top, approach_top]), leave_q, down, r - 2)[:-1],
+        # The empty cup crosses the crate's wall on P's side half a package height above the
+        # packages waiting on the conveyor (their tops at P's height); where heading straight
+        # for the meeting point would cross lower, the wall's top is a waypoint.
+        wall = np.array([g.crate_width_mm if side > 0 else 0.0, yp + ph / 2])
+        ret_w = [Q, ret_top, approach_top]
+        frac = (wall[0] - Q[0]) / (ret_top[0] - Q[0]) if ret_top[0] != Q[0] else -1.0
+        if 0.0 < frac < 1.0 and Q[1] + frac * (ret_top[1] - Q[1]) < wall[1]:
+            ret_w = [Q, wall, ret_top, approach_top]
+        leave_q = (ret_w[1] - Q) / np.hypot(*(ret_w[1] - Q))  # the empty cup heads straight for it
+        ret = np.vstack([_arc(np.array(ret_w), leave_q, down, r - 2)[:-1],
                          _line(approach_top, P, 2)])
         xy = np.vstack([transfer, ret[1:]])
         assert xy.shape[0] == n
@@ -263,7 +271,10 @@ def generate_path(g: CellGeometry) -> GeneratedPath:
         i = int(np.flatnonzero(low)[0])
         raise GeometryError(f'lift_height_mm {g.lift_height_mm:g}: point {i + 1} carries the package '
                             f'{ph - xy[i, 1]:.1f} mm into the crate; raise the lift height')
-    depth = collision_depths(xy, bounds)
+    # Between the points too: the polyline, finely divided (the cup follows it within the RMSE).
+    f = np.linspace(0.0, 1.0, 9)[:-1]
+    fine = (xy[:-1, None] + f[None, :, None] * (xy[1:] - xy[:-1])[:, None]).reshape(-1, 2)
+    depth = collision_depths(np.vstack([fine, xy[-1:]]), bounds)
     if max(depth.values()) > COLLISION_TOLERANCE_MM:
         raise GeometryError(f'the path passes {max(depth.values()):.1f} mm into the cell '
                             f'({", ".join(k for k, v in depth.items() if v > COLLISION_TOLERANCE_MM)}); '
