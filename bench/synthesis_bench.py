@@ -14,7 +14,9 @@ Prints a table and writes bench/results/synthesis.json.
 --layouts: the path family instead. `fivebar-synth run`'s synthesis (cell profile with stops,
 every requirement checked) on Table 2, on every CSV of --layout-dir (default /work/shared/layouts)
 and on the generated geometries of test/test_cell_path.py, each timed in this one process with
-its ratio to Table 2's time (the issue's limit: 1.5) and whether every requirement is met. Stored
+its ratio to Table 2's time (the mean of a run first and one last; the issue's limit: 1.5), whether
+every requirement is met and the tests' independent check (forward kinematics of result.json's
+dense samples: key points, RMSE, reversals per crank). Stored
 under "layouts" in bench/results/synthesis.json (the other rows are kept).
 """
 
@@ -100,28 +102,45 @@ def layouts(layout_dir: Path) -> list[dict]:
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from fivebar_packing.core.geometry import CellGeometry
+    from fivebar_packing.core.pipeline import to_json
     from fivebar_packing.core.points import path_from_geometry
     from test.test_cell_path import GENERATED
+    from test.test_cli_synth import _independent_check
 
-    cases = [('Table 2 (default)', load_points(default_points_file()))]
+    table2 = load_points(default_points_file())
+    cases = [('Table 2 (default)', table2)]
     cases += [(f.stem, load_points(f)) for f in sorted(layout_dir.glob('*.csv'))]
     cases += [('generated: default geometry', path_from_geometry(CellGeometry()))]
     cases += [(f'generated: {k}', path_from_geometry(CellGeometry(**v))) for k, v in sorted(GENERATED.items())]
+    cases += [('Table 2 (default, again)', table2)]  # the machine's drift over the bench
     synth = SynthesisSettings()
     prof = ProfileSettings(stop_points=True)  # as fivebar-synth run
     rows = []
     for name, path in cases:
         t0 = time.perf_counter()
+        chk: dict = {}
         try:
             res = synthesize(path, synth, prof)
+            wall = time.perf_counter() - t0
             met, unmet = bool(res.metrics['requirements_met']), list(res.metrics['requirement_failures'])
+            # The independent check of the tests: forward kinematics of result.json's samples.
+            c = _independent_check(to_json(res))
+            chk = dict(samples=len(res.profile.samples.t), assembles=bool(c['assembles']), key_max_mm=c['key_max'],
+                       rmse_mm=c['rmse'], reversals=[c['rev1'], c['rev5']])
+            met = (met and c['assembles'] and c['key_max'] <= 0.05 and c['rmse'] <= 1.0
+                   and max(c['rev1'], c['rev5']) <= 4)
         except Exception as exc:  # a layout with no feasible mechanism is a row, not the end
+            wall = time.perf_counter() - t0
             met, unmet = False, [f'{type(exc).__name__}: {exc}']
-        wall = time.perf_counter() - t0
-        rows.append(dict(case=name, wall_s=wall, ratio=wall / rows[0]['wall_s'] if rows else 1.0,
-                         requirements_met=met, unmet=unmet))
-        print(f"| {name} | {wall:.1f} | {rows[-1]['ratio']:.2f} | {'yes' if met else 'NO: ' + '; '.join(unmet)} |",
-              flush=True)
+        rows.append(dict(case=name, wall_s=wall, requirements_met=met, unmet=unmet, check=chk))
+        print(f"| {name} | {wall:.1f} | {'yes' if met else 'NO: ' + '; '.join(unmet)} | "
+              f"{chk.get('key_max_mm', float('nan')):.4f} | {chk.get('rmse_mm', float('nan')):.3f} | "
+              f"{chk.get('reversals')} |", flush=True)
+    base = 0.5 * (rows[0]['wall_s'] + rows[-1]['wall_s'])
+    for r in rows:
+        r['ratio'] = r['wall_s'] / base
+    print(f"Table 2 (mean of first and last): {base:.1f} s; ratios: "
+          + ', '.join(f"{r['case']} {r['ratio']:.2f}" for r in rows[1:-1]))
     return rows
 
 
@@ -134,7 +153,8 @@ def main() -> None:
     if args.layouts:
         out = Path(__file__).with_name('results') / 'synthesis.json'
         doc = json.loads(out.read_text()) if out.is_file() else {}
-        print('| layout | wall (s) | ratio to Table 2 | requirements met |\n|---|---|---|---|')
+        print('| layout | wall (s) | requirements met | key max (mm) | RMSE (mm) | reversals |\n'
+              '|---|---|---|---|---|---|')
         doc['layouts'] = dict(machine=platform.platform(), rows=layouts(args.layout_dir))
         out.parent.mkdir(exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))

@@ -58,7 +58,10 @@
     max_velocity: 6.0         # rad/s: setpoints above never reach the bus
     max_acceleration: 40.0    # rad/s^2
     quick_stop_deceleration: 80.0  # rad/s^2, written to 0x6085
-    watchdog_s: 0.1           # no fresh setpoint for this long while following: fault, stop both
+    watchdog_s: 0.2           # no fresh setpoint for this long while following: fault, stop both. Above
+                              # trajectory_node's lookahead_s (0.1) + starve_grace_s (0.04): a stall the
+                              # look-ahead covers does not stop the cell (the node default 0.1 suits its
+                              # default 0.02 s look-ahead)
     following_error_limit: 0.2  # rad; also the drives' 0x6065 window
     heartbeat_period_s: 0.1   # drives' producer heartbeat (0x1017)
     heartbeat_timeout_s: 0.35 # a heartbeat older than this: fault

@@ -216,3 +216,22 @@ def test_default_run_meets_the_paper_and_beats_it(tmp_path):
         stats = doc['metrics']['paper_style']['crank_at_paper_timing'][crank]
         assert stats['vel_std'] <= paper.TABLE9['gra_c'][2]
         assert stats['acc_std'] <= paper.TABLE10['gra_c'][2]
+
+
+def test_a_layout_no_mechanism_can_serve_exits_3_with_the_reason(tmp_path, capsys, monkeypatch):
+    # Valid points whose stage 1 finds pivots but no stage-2 mechanism: the layout, not the
+    # input's form, is what the user must change (exit 3, the reason printed and in result.json).
+    from fivebar_packing.cli import synth as cli
+    from fivebar_packing.core.pipeline import InfeasibleLayoutError
+
+    def infeasible(*args, **kwargs):
+        raise InfeasibleLayoutError('stage2: no feasible mechanism on any stage-1 candidate tried: #3: none')
+
+    monkeypatch.setattr(cli, 'synthesize', infeasible)
+    out = tmp_path / 'o'
+    assert main(['run', '--out', str(out), '--no-plots', '--quiet']) == 3
+    err = capsys.readouterr().err
+    assert 'requirement not met: no feasible mechanism for this layout' in err and 'Traceback' not in err
+    doc = json.loads((out / 'result.json').read_text())
+    assert doc['requirements']['met'] is False and doc['mechanism'] is None
+    assert 'no feasible mechanism' in doc['requirements']['unmet'][0]

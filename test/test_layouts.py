@@ -1,4 +1,4 @@
-"""Other cells: each shared layout and generated geometry synthesises with every requirement met,
+"""Other cells: shared layouts and generated geometries synthesise with every requirement met,
 checked from outside by forward kinematics of result.json at the dense profile's 1440 samples."""
 
 import json
@@ -14,8 +14,13 @@ from .test_cell_path import GENERATED
 from .test_cli_synth import _independent_check
 
 SHARED = Path('/work/shared/layouts')
-CASES = [pytest.param(f'shared:{f.name}', id=f.stem) for f in sorted(SHARED.glob('*.csv'))]
-CASES += [pytest.param(f'generated:{k}', id=k) for k in sorted(GENERATED)]
+# Three representative cases keep the suite within its time (about 15 s each): a shared layout,
+# a raised conveyor (P's clearance on a return that must cross the crate's wall above it) and
+# taller packages (a stage-1 pick whose crank AB would turn between the points, so the next
+# stage-1 candidate is taken). All 3 shared layouts and the 5 generated geometries, with the same
+# independent check, run in `bench/synthesis_bench.py --layouts` (README, Synthesis).
+IN_SUITE = ('shared:wide_crate_s110.csv', 'generated:raised_conveyor_p680', 'generated:tall_packages')
+CASES = [pytest.param(c, id=c.split(':', 1)[1].removesuffix('.csv')) for c in IN_SUITE]
 
 
 def _points_file(case: str, tmp_path: Path) -> Path:

@@ -24,8 +24,6 @@ def _knots(K: int) -> prof.Knots:
                       stop_knots=np.array([], dtype=int), dwell_s=np.zeros(K))
 
 
-@pytest.mark.xfail(reason='known gap: preserve_shape leaves extra reversals on some synthetic sequences '
-                          '(steps of 0.001 rad beside 1 rad ones); see the issue 12 report', strict=False)
 @settings(derandomize=True, max_examples=60, deadline=None)
 @given(st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=30), st.lists(st.floats(0.05, 1.0), min_size=30,
                                                                        max_size=30))

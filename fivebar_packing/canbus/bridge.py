@@ -45,6 +45,7 @@ import fivebar_packing._motor_core as mc
 
 from ..core.cia402 import MODE_CSP
 from ..core.drive import JointCalibration, JointLimits, SetpointWindow, interpolation_period
+from ..realtime import realtime_priority
 from .sim_od import od_entries
 
 SYNC_OVERFLOW = mc.SYNC_OVERFLOW  # 0x1019: the SYNC counter runs 1..240
@@ -52,6 +53,10 @@ LOOP_PRIORITY = 20  # SCHED_FIFO priority of the core's loop thread
 MASTER_NODE_ID = 127  # this master's heartbeat id (0x77F), which the drives consume (0x1016)
 ABORT_QUICK_STOP = 3  # 0x6007 abort connection option code: quick stop on a communication error
 LOG_DRAIN_S = 0.05
+# The log writer's thread holds the GIL for a few ms every LOG_DRAIN_S; it runs SCHED_FIFO (where
+# permitted) so that an ordinary task never preempts it while it holds the GIL that the node's
+# feedback thread, which hands the core its windows, waits for (priority inversion).
+LOG_PRIORITY = 14
 SIM_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'silence_sdo', 'set_lag')
 
 
@@ -465,10 +470,6 @@ class CanBridge:
         self.cfg = cfg
         self.core.configure(core_config(cfg, self.wall_offset))
 
-    def fault(self, reason: str) -> None:
-        """Raise a fault from outside the core; it acts on it in its next period."""
-        self.core.command('raise_fault', reason)
-
     def recover(self, timeout: float = 10.0) -> str:
         """Fault reset and re-enable both drives at their actual positions; the bridge then holds
         (READY) until the setpoint stream starts at those positions. Raises BringUpError naming
@@ -562,6 +563,7 @@ class CanBridge:
             self._log.write(self.core.pop_log(), self.core.snapshot(False)['log_dropped'])
 
     def _log_loop(self) -> None:
+        realtime_priority(LOG_PRIORITY)
         while not self._log_stop.wait(LOG_DRAIN_S):
             self._drain_log()
 

@@ -620,7 +620,11 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: pr
     stage-1 pivot, which stage 1's objectives cannot see; with the smoothness limit of stage 2
     (SynthesisSettings.vel_std_limit) the GRA-C pivot may leave stage 2 nothing feasible. Then
     stage-1 candidates spread along the front are screened with a short stage 2, and the one with
-    the highest G-C index among those that admit a feasible stage 2 is taken.
+    the highest G-C index among those that admit a feasible stage 2 is taken. The same screened
+    candidates are tried next when no stage-2 candidate on the first pivot meets the requirements
+    (crank AB's motion is fixed by stage 1, and it may turn between the points). When no stage 2
+    is feasible on any of them: without the smoothness limit again where the requirements do not
+    include it, else InfeasibleLayoutError.
     """
     # The paper's smoothness figures are for a profile that never stops; with the stops that
     # vertical grasp and release need they are reported, not required.

@@ -302,7 +302,14 @@ def _bad_steps(delta: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ext = a + p * u_ext + q * u_ext**2
     v = np.stack([a, b, ext], axis=-1) * s[..., None]
     wrong = (mask & (v < 0)).any(axis=-1)
-    return wrong | ((s == 0) & ((a != 0) | (b != 0)))
+    # Inside the piece the velocity may change sign only as often as its ends call for: once for
+    # each end where it has the other direction (a turn at that knot that happens inside the
+    # piece). A piece that starts and ends in its own direction but dips between adds two turns.
+    inside = (u_ext > 0.0) & (u_ext < 1.0)
+    sa, sb, se = np.sign(a * s), np.sign(b * s), np.sign(ext * s)
+    changes = np.where(inside, ((sa * se) < 0).astype(int) + ((se * sb) < 0), ((sa * sb) < 0).astype(int))
+    allowed = (sa < 0).astype(int) + (sb < 0)
+    return wrong | (changes > allowed) | ((s == 0) & ((a != 0) | (b != 0)))
 
 
 def monotone_velocity(delta: np.ndarray, h: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -28,6 +28,7 @@ the core's heartbeat (0x1016) and quick-stop when it ends (0x6007).
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -404,6 +405,9 @@ class _PublisherFilter:
 
 
 def main(args: list[str] | None = None) -> None:
+    # Shorter GIL slices: the feedback thread, which feeds the core its windows, gets the GIL back
+    # sooner from the log writer or an executor thread.
+    sys.setswitchinterval(0.0005)
     # Two threads: a recover (which waits for the core's walk) never holds up the reports.
     run_node('can_bridge_node', CanBridgeNode, lambda: MultiThreadedExecutor(num_threads=2), args)
 
