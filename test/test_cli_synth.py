@@ -233,5 +233,5 @@ def test_a_layout_no_mechanism_can_serve_exits_3_with_the_reason(tmp_path, capsy
     err = capsys.readouterr().err
     assert 'requirement not met: no feasible mechanism for this layout' in err and 'Traceback' not in err
     doc = json.loads((out / 'result.json').read_text())
-    assert doc['requirements']['met'] is False and doc['mechanism'] is None
+    assert doc['requirements']['met'] is False and doc['mechanism'] is None and doc['profile'] is None
     assert 'no feasible mechanism' in doc['requirements']['unmet'][0]

@@ -1,11 +1,12 @@
 """The fault matrix over ROS: the three nodes in-process (the bridge's native motor core on a
-thread of its own, its simulated drives on the core's in-process bus). For each fault on each
-axis: the fault reason and /diagnostics name the cause and the axis, both axes stop and nothing
+thread of its own, its simulated drives on the core's in-process bus). For each fault: the fault
+reason and /diagnostics name the cause and the axis, both axes stop and nothing
 moves until recover (the simulated cranks' real angles stand still, joint_states too where the
 drives report, no cycle event), recover is refused while the cause lasts, and once it is gone
 recover resumes cycling (new pick/place events). Judged from states and events, not timing: the
 quick stop in the very next period is test_bridge_stepped.py's (a SteppedClock); a stream loss
-over ROS is test_can_processes.py's (the trajectory process stopped with SIGSTOP).
+over ROS is test_can_processes.py's (the trajectory process stopped with SIGSTOP). Each fault
+runs once here, on one axis or the other; every fault on each axis is test_bridge_stepped.py's.
 """
 
 import json
@@ -94,9 +95,13 @@ def _next_event(h, probe, rec, what):
         time.sleep(0.2)
 
 
+# Each fault once over ROS, the axes taking turns (both axes of every fault, frame by frame, are
+# test_bridge_stepped.py's): what this adds is the ROS side, which is the same for either axis.
+CASES = [(kind, ('crank_ab', 'crank_fe')[i % 2]) for i, kind in enumerate(FAULTS)]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize('joint', ['crank_ab', 'crank_fe'])
-@pytest.mark.parametrize('kind', list(FAULTS))
+@pytest.mark.parametrize('kind, joint', CASES)
 def test_each_fault_stops_both_names_the_cause_and_recover_resumes_cycling(cell, kind, joint):
     h, bridge, probe, rec = cell
     inject, undo, words = FAULTS[kind]

@@ -110,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help='time of the whole double cycle P->M->P->N->P in s (default 12: 6 s per pick-and-place)')
     run.add_argument('--vel-std-limit', type=_limit, default=0.91,
                      help="largest crank velocity std (rad/s at a 12 s double cycle) a selected mechanism may "
-                          "have; default 0.91 (the paper's); 'none' switches the limit off")
+                          "have; default 0.91 (the paper's); 'none' switches the limit off. A preference: where it "
+                          "admits no mechanism, the run goes on without it (metrics.selection.vel_std_limit_lifted)")
     run.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     run.add_argument('--quiet', action='store_true', help='no progress and no table')
     pa = sub.add_parser('path', help="the desired path from the cell's geometry (Section 2.1), as a points file")
@@ -282,7 +283,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         # the layout, not the input's form (exit 3, like unmet requirements; result.json says why).
         text = f'no feasible mechanism for this layout ({exc})'
         out.mkdir(parents=True, exist_ok=True)
-        doc_fail = dict(mechanism=None, metrics=dict(requirements_met=False, requirement_failures=[text]),
+        doc_fail = dict(mechanism=None, profile=None, metrics=dict(requirements_met=False, requirement_failures=[text]),
                         requirements=dict(met=False, unmet=[text],
                                           checks=[dict(name='feasible_mechanism', value=0.0, limit=1.0, unit='',
                                                        met=False, text=text)]),
