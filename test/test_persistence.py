@@ -48,8 +48,9 @@ PUBLISHED = ('source', 'mechanism', 'cycle_s', 'packages_per_minute', 'metrics')
 SMALL = ('population:=16', 'generations:=4')  # a resynthesis of a few seconds
 # Runs this small may miss the cell's requirements (then the node keeps the last good result,
 # test_nodes checks that); these kill tests need resyntheses that succeed, and these seeds do at
-# 16 x 4 (measured with core.cell.run_request; seeds 4, 5, 7, 8, 9 do not).
-SEEDS = (1, 2, 3, 6, 10, 13, 14)
+# 16 x 4 (measured with core.cell.run_request on 2026-12-16; seed 2 does not: its profile breaks
+# the acceleration limit). A change of the synthesis may change them: measure again then.
+SEEDS = (1, 3, 4, 5, 6, 7, 8)
 
 # Test-only interposer: stop the process inside save_state, write a marker file, and wait there
 # to be killed. FIVEBAR_TEST_STALL=dump: half the document is written and flushed to the
@@ -347,7 +348,7 @@ def _raise(exc: BaseException) -> Callable[..., None]:
 
 @pytest.mark.parametrize('where', ['dump: disk full', 'dump: Ctrl-C', 'fsync', 'rename'])
 def test_a_failed_save_leaves_the_previous_state_intact(tmp_path, monkeypatch, where):
-    a, b = _doc(), _doc(10.0)
+    a, b = _doc(), _doc(14.0)
     save_state(tmp_path, a)
     before = (tmp_path / 'state.json').read_bytes()
     exc: BaseException = KeyboardInterrupt() if 'Ctrl-C' in where else OSError(28, 'No space left on device')
@@ -370,7 +371,7 @@ def test_a_failed_save_leaves_the_previous_state_intact(tmp_path, monkeypatch, w
 @pytest.mark.parametrize('stall', ['dump', 'fsync'])
 def test_sigkill_inside_save_state_leaves_the_previous_state(tmp_path, stall):
     state_dir = tmp_path / 'state'
-    a, b = _doc(), _doc(10.0)
+    a, b = _doc(), _doc(14.0)
     save_state(state_dir, a)
     before = (state_dir / 'state.json').read_bytes()
     (tmp_path / 'b.json').write_text(json.dumps(b))
@@ -397,7 +398,7 @@ def test_sigkill_inside_save_state_leaves_the_previous_state(tmp_path, stall):
 
 
 def test_load_state_reads_state_json_only(tmp_path):
-    a, b = _doc(), _doc(10.0)
+    a, b = _doc(), _doc(14.0)
     blob_b = json.dumps(b)
     (tmp_path / '.state.complete.tmp').write_text(blob_b)
     (tmp_path / '.state.partial.tmp').write_text(blob_b[:1000])
