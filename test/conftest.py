@@ -63,3 +63,13 @@ def _no_process_outlives_its_module() -> Iterator[None]:
                 os.waitpid(p, os.WNOHANG)
             except ChildProcessError:
                 pass
+
+
+@pytest.fixture
+def harness() -> Iterator[object]:
+    """An in-process rclpy harness, closed (nodes, their stream threads, the executor) even when
+    the test fails. Imported here, not at the top: most test modules need no rclpy."""
+    from .rclpy_harness import Harness
+
+    with Harness() as h:
+        yield h

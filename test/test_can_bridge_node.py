@@ -18,17 +18,8 @@ import fivebar_packing.canbus.bridge as bridge_module
 from fivebar_packing.canbus.bridge import BridgeState
 from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
 
-from .rclpy_harness import Harness, wait_for
+from .rclpy_harness import wait_for
 from .test_nodes import LATCHED
-
-
-@pytest.fixture
-def harness():
-    h = Harness()
-    try:
-        yield h
-    finally:
-        h.close()
 
 
 @pytest.fixture

@@ -50,7 +50,7 @@ from fivebar_packing.core.paths import shipped_config
 from fivebar_packing.nodes.can_bridge_node import SETPOINT_QOS, CanBridgeNode
 from fivebar_packing.ros.convert import raw_to_window
 
-from .rclpy_harness import Harness, wait_for
+from .rclpy_harness import wait_for
 from .test_nodes import LATCHED
 
 RATE = 250  # Hz: the bridge's SYNC rate
@@ -460,15 +460,6 @@ def test_fuzzed_setpoints_never_reach_the_bus(stepped):
 
 
 # -- one case over ROS -----------------------------------------------------------------------------------
-
-@pytest.fixture
-def harness():
-    h = Harness()
-    try:
-        yield h
-    finally:
-        h.close()
-
 
 def test_a_garbled_message_is_refused_with_a_reason_in_diagnostics(harness, request):
     node = harness.add(CanBridgeNode(context=harness.context, parameter_overrides=[

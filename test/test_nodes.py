@@ -18,15 +18,9 @@ from fivebar_packing.nodes.synthesis_node import SynthesisNode
 from fivebar_packing.nodes.trajectory_node import TrajectoryNode
 from fivebar_packing.ros.convert import seconds
 
-from .rclpy_harness import Harness, wait_for
+from .rclpy_harness import wait_for
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
-
-
-@pytest.fixture
-def harness():
-    with Harness() as h:  # closed (nodes, their stream threads, the executor) even when the test fails
-        yield h
 
 
 def _synthesis(h, tmp_path, ns='/fivebar', **params):
