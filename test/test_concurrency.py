@@ -45,7 +45,7 @@ def test_resynthesis_in_a_tight_loop_leaves_the_cycle_going(tmp_path, monkeypatc
             assert client.wait_for_service(timeout_sec=30.0)
             n_before = len(probe.rec.events)
             # back to back for at least 15 s and until two resyntheses are done (the worker runs at
-            # nice 19: slow on a busy host); the deadline is for a hang
+            # niced: slower on a busy host); the deadline is for a hang
             t_end, deadline = time.monotonic() + 15.0, time.monotonic() + 300.0
             while time.monotonic() < t_end or sum(a.success for a in answers) < 2:
                 assert time.monotonic() < deadline, [a.message for a in answers]

@@ -24,7 +24,9 @@ def cell(tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     procs = []
     try:  # stopped (and their children: the synthesis worker) even when a start or the test fails
-        for cmd in ([str(BIN / 'synthesis_node'), '--ros-args', '-p', f'state_dir:={tmp_path / "state"}'],
+        for cmd in ([str(BIN / 'synthesis_node'), '--ros-args', '-p', f'state_dir:={tmp_path / "state"}',
+                     # a resynthesis of seconds, not the default's (test_cli_synth runs that)
+                     '-p', 'population:=40', '-p', 'generations:=30'],
                     [str(BIN / 'trajectory_node')]):
             # to files, not pipes: a pipe nobody reads fills and blocks a node's logging
             with (tmp_path / f'{Path(cmd[0]).name}.log').open('w') as log:

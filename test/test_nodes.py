@@ -85,7 +85,7 @@ def test_resynthesize_busy_success_and_failure_keeps_the_previous(harness, tmp_p
     first = harness.call_async(probe, Trigger, '/fivebar/synthesis/resynthesize')
     busy = harness.call(probe, Trigger, '/fivebar/synthesis/resynthesize')
     assert not busy.success and 'busy' in busy.message
-    wait_for(first.done, 120.0, 'resynthesis')
+    wait_for(first.done, 300.0, 'resynthesis')  # for a hang: the worker is niced
     res = first.result()
     assert res.success, res.message
     assert 'total' in res.message and 'RMSE' in res.message

@@ -231,7 +231,7 @@ def test_sigkill_mid_resynthesis_restarts_on_the_last_good_result(tmp_path):
         with _synthesis_node(state_dir, log, *SMALL, f'seed:={SEEDS[0]}') as proc:
             assert c.started(proc, log)['source'] == 'paper Table 11'
             fut = c.resynthesize()
-            assert spin_for(ex, 120.0, fut.done), 'resynthesis took over 120 s'
+            assert spin_for(ex, 300.0, fut.done), 'resynthesis took over 300 s'
             assert fut.result().success, fut.result().message
             assert spin_for(ex, 10.0, lambda: c.mechs and c.mechs[-1]['source'] == 'synthesis')
             pub_a = c.mechs[-1]
@@ -264,12 +264,12 @@ def test_sigkill_mid_resynthesis_restarts_on_the_last_good_result(tmp_path):
                 before = _temps(state_dir)
                 fut = c.resynthesize()
                 if stall:
-                    assert spin_for(ex, 120.0, marker.exists), f'never reached save_state:\n{log.read_text()}'
+                    assert spin_for(ex, 300.0, marker.exists), f'never reached save_state:\n{log.read_text()}'
                     new = _temps(state_dir) - before
                     assert len(new) == 1, new
                     tmp = state_dir / new.pop()
                 else:
-                    assert spin_for(ex, 120.0, when), f'no {name} progress: {c.progress}'
+                    assert spin_for(ex, 300.0, when), f'no {name} progress: {c.progress}'
                     assert not fut.done(), f'the resynthesis ended before the kill: {fut.result().message}'
                 workers = [cmd for _, cmd in _group(proc.pid) if 'spawn_main' in cmd]
                 if name.startswith('the temporary appears'):

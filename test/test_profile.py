@@ -74,6 +74,27 @@ def test_key_points_exact_and_rmse_within_budget():
     assert cp.samples.t.size >= 720
 
 
+@pytest.mark.parametrize('stops', [False, True], ids=['periodic', 'stops'])
+@pytest.mark.parametrize('acc_cap', [None, 3.0], ids=['no_cap', 'cap'])
+def test_timing_gradient_is_that_of_the_cost(stops, acc_cap):
+    s = prof.ProfileSettings(stop_points=stops, dwell_p_s=0.3 if stops else 0.0)
+    knots, y, winds = _knots_and_y(s)
+    layout = prof.spline_layout(knots)
+    w = np.array(winds)
+    delta = prof.knot_steps(y, w)
+    motion = s.cycle_s - s.total_dwell_s
+    # Uneven step times, so that the reversal penalty is active somewhere.
+    h = prof.initial_durations(y, winds, motion) * np.exp(np.random.default_rng(0).normal(0.0, 0.3, delta.shape[1]))
+    h *= motion / h.sum()
+    cost, grad = prof.timing_cost_grad(layout, h, delta, w, s.cycle_s, acc_cap)
+    assert cost == pytest.approx(prof.timing_costs(knots, layout, h[None], delta, w, s.cycle_s, acc_cap)[0], rel=1e-12)
+    step = np.diag(h * 1e-7)
+    up = prof.timing_costs(knots, layout, h + step, delta, w, s.cycle_s, acc_cap)
+    down = prof.timing_costs(knots, layout, h - step, delta, w, s.cycle_s, acc_cap)
+    central = (up - down) / (2e-7 * h)
+    np.testing.assert_allclose(grad, central, rtol=0, atol=1e-6 * np.abs(central).max())
+
+
 def test_timing_optimisation_lowers_the_smoothness_cost():
     s = prof.ProfileSettings()
     knots, y, winds = _knots_and_y(s)

@@ -195,14 +195,8 @@ def knot_steps(y: np.ndarray, winds: np.ndarray) -> np.ndarray:
     return y_next - y
 
 
-def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Second derivatives at both ends of every step, for a batch of step times.
-
-    h: (B, K) step times; delta: (C, K) angle steps of C curves. Returns m0, m1 of shape (B, C, K).
-    Each step contributes its part of the classic tridiagonal moment equations
-    h_(k-1) m_(k-1) + 2 (h_(k-1) + h_k) m_k + h_k m_(k+1) = 6 (d_k / h_k - d_(k-1) / h_(k-1)),
-    with zero end slopes at stops.
-    """
+def moment_matrix(layout: SplineLayout, h: np.ndarray) -> np.ndarray:
+    """The moment equations' matrix for a batch of step times h (B, K): (B, U, U), symmetric."""
     B = h.shape[0]
     U = layout.n_moments
     L, R = layout.left, layout.right
@@ -211,12 +205,28 @@ def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tup
     A[:, R * U + R] += 2 * h
     A[:, L * U + R] += h
     A[:, R * U + L] += h
+    return A.reshape(B, U, U)
+
+
+def solve_moments_full(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Every moment, (B, C, U), for step times h (B, K) and angle steps delta (C, K).
+
+    Each step contributes its part of the classic tridiagonal moment equations
+    h_(k-1) m_(k-1) + 2 (h_(k-1) + h_k) m_k + h_k m_(k+1) = 6 (d_k / h_k - d_(k-1) / h_(k-1)),
+    with zero end slopes at stops.
+    """
+    L, R = layout.left, layout.right
     slope = delta[None, :, :] / h[:, None, :]  # (B, C, K)
-    rhs = np.zeros((B, delta.shape[0], U))
+    rhs = np.zeros((h.shape[0], delta.shape[0], layout.n_moments))
     rhs[:, :, L] += 6 * slope
     rhs[:, :, R] -= 6 * slope
-    m = np.linalg.solve(A.reshape(B, U, U), rhs.transpose(0, 2, 1)).transpose(0, 2, 1)
-    return m[:, :, L], m[:, :, R]
+    return np.linalg.solve(moment_matrix(layout, h), rhs.transpose(0, 2, 1)).transpose(0, 2, 1)
+
+
+def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Second derivatives at both ends of every step, m0 and m1 of shape (B, C, K)."""
+    m = solve_moments_full(layout, h, delta)
+    return m[:, :, layout.left], m[:, :, layout.right]
 
 
 @dataclass(frozen=True)
@@ -434,15 +444,27 @@ REVERSAL_PENALTY = 100.0
 MIN_SPEED_FRACTION = 0.2
 
 
-def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray,
-                 cycle_s: float, acc_cap: float | None = None) -> np.ndarray:
-    """Smoothness cost for a batch of step times h (B, K): exact integrals per cubic piece.
+@dataclass(frozen=True)
+class _CostParts:
+    """The smoothness cost of a batch of step times and what its gradient needs."""
 
-    var(omega) = (1/T) int theta'^2 dt - (wind/T)^2 and var(alpha) = (1/T) int theta''^2 dt (the
-    mean acceleration is zero: the velocity returns to its start), summed over the cranks, each
-    scaled by the paper's figures; plus the reversal penalty.
-    """
-    m0, m1 = solve_moments(layout, h, delta)
+    cost: np.ndarray  # (B,)
+    m: np.ndarray  # (B, C, U) moments
+    m0: np.ndarray  # (B, C, K)
+    m1: np.ndarray
+    b: np.ndarray  # velocity on a step: omega(u) = b + p u + q u^2, u in [0, 1]
+    p: np.ndarray
+    q: np.ndarray
+    u_ext: np.ndarray  # where |omega| has its extremum inside the step
+    short: np.ndarray  # (B, C, K, 3) speed below the floor, where the direction is prescribed
+    direction: np.ndarray  # (C, K)
+    over: np.ndarray  # (B, C, K) knot acceleration above the cap
+
+
+def _cost_parts(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
+                acc_cap: float | None) -> _CostParts:
+    m = solve_moments_full(layout, h, delta)
+    m0, m1 = m[:, :, layout.left], m[:, :, layout.right]
     hh = h[:, None, :]
     b = delta[None] / hh - hh * (2 * m0 + m1) / 6
     p = m0 * hh
@@ -454,7 +476,6 @@ def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.nd
     var_a = int_a2 / T
     vs, as_ = reference_scales(T)
     cost = (var_v / vs**2 + var_a / as_**2).sum(axis=1)
-    # Velocity on a step: omega(u) = b + p u + q u^2, u in [0, 1]; its extremum is at -p / 2q.
     d, mask = direction_masks(delta)
     with np.errstate(divide='ignore', invalid='ignore'):
         u_ext = np.clip(np.where(q != 0, -p / (2 * q), 0.0), 0.0, 1.0)
@@ -462,35 +483,88 @@ def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.nd
     floor = MIN_SPEED_FRACTION * np.abs(delta)[None, ..., None] / hh[..., None]
     short = np.minimum(v - floor, 0.0) * mask[None]
     cost += REVERSAL_PENALTY * (short**2).sum(axis=(1, 2, 3)) / vs**2
+    over = np.zeros_like(m0)
     if acc_cap is not None:
         # A cubic's acceleration is linear on each piece: its peaks are the knot moments.
         over = np.maximum(np.maximum(np.abs(m0), np.abs(m1)) - acc_cap, 0.0)
         cost += REVERSAL_PENALTY * (over**2).sum(axis=(1, 2)) / as_**2
-    return cost
+    return _CostParts(cost=cost, m=m, m0=m0, m1=m1, b=b, p=p, q=q, u_ext=u_ext, short=short, direction=d, over=over)
+
+
+def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray,
+                 cycle_s: float, acc_cap: float | None = None) -> np.ndarray:
+    """Smoothness cost for a batch of step times h (B, K): exact integrals per cubic piece.
+
+    var(omega) = (1/T) int theta'^2 dt - (wind/T)^2 and var(alpha) = (1/T) int theta''^2 dt (the
+    mean acceleration is zero: the velocity returns to its start), summed over the cranks, each
+    scaled by the paper's figures; plus the reversal penalty (speed below a floor on steps where
+    the direction is prescribed) and the penalty on knot accelerations above acc_cap.
+    """
+    return _cost_parts(layout, h, delta, winds, cycle_s, acc_cap).cost
+
+
+def timing_cost_grad(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
+                     acc_cap: float | None = None) -> tuple[float, np.ndarray]:
+    """timing_costs for one set of step times h (K,) and its exact gradient d cost / d h (K,).
+
+    The moments depend on h through A(h) m = r(h); their part of the gradient comes from one
+    adjoint solve A lambda = d cost / d m (A is symmetric), not from a solve per step.
+    """
+    c = _cost_parts(layout, h[None], delta, winds, cycle_s, acc_cap)
+    m, m0, m1, b, p, q, u = c.m[0], c.m0[0], c.m1[0], c.b[0], c.p[0], c.q[0], c.u_ext[0]
+    T = cycle_s
+    vs, as_ = reference_scales(T)
+    wv, wa = 1.0 / (T * vs**2), 1.0 / (T * as_**2)
+    # Upstream gradients per step (C, K): d cost / d b, p, q, and h, m0, m1 directly.
+    g_b = wv * h * (2 * b + p + 2 * q / 3)
+    g_p = wv * h * (2 * p / 3 + b + q / 2)
+    g_q = wv * h * (2 * q / 5 + 2 * b / 3 + p / 2)
+    g_h = wv * (b**2 + p**2 / 3 + q**2 / 5 + b * p + 2 * b * q / 3 + p * q / 2) + wa * (m0**2 + m0 * m1 + m1**2) / 3
+    g_m0 = wa * h * (2 * m0 + m1) / 3
+    g_m1 = wa * h * (m0 + 2 * m1) / 3
+    # Reversal penalty. At an inner extremum d omega / d u = 0, so u_ext's own change adds nothing.
+    g_s = 2 * REVERSAL_PENALTY * c.short[0] / vs**2 * c.direction[..., None]  # (C, K, 3), d cost / d v
+    g_b += g_s.sum(axis=-1)
+    g_p += g_s[..., 1] + g_s[..., 2] * u
+    g_q += g_s[..., 1] + g_s[..., 2] * u**2
+    g_h += (2 * REVERSAL_PENALTY * c.short[0] / vs**2).sum(axis=-1) * MIN_SPEED_FRACTION * np.abs(delta) / h**2
+    if acc_cap is not None:
+        g_o = 2 * REVERSAL_PENALTY * c.over[0] / as_**2
+        first = np.abs(m0) >= np.abs(m1)
+        g_m0 += np.where(first, g_o * np.sign(m0), 0.0)
+        g_m1 += np.where(first, 0.0, g_o * np.sign(m1))
+    # b, p, q from h, m0, m1.
+    g_h += g_b * (-delta / h**2 - (2 * m0 + m1) / 6) + g_p * m0 + g_q * (m1 - m0) / 2
+    g_m0 += g_b * (-h / 3) + g_p * h - g_q * h / 2
+    g_m1 += g_b * (-h / 6) + g_q * h / 2
+    L, R = layout.left, layout.right
+    g_m = np.zeros_like(m)
+    g_m[:, L] += g_m0  # each of L and R holds a moment once
+    g_m[:, R] += g_m1
+    lam = np.linalg.solve(moment_matrix(layout, h[None])[0], g_m.T).T  # (C, U)
+    # d cost / d h_k through m: lambda . (d r / d h_k - d A / d h_k m).
+    lL, lR, mL, mR = lam[:, L], lam[:, R], m[:, L], m[:, R]
+    g_h += -6 * delta / h**2 * (lL - lR) - (lL * (2 * mL + mR) + lR * (2 * mR + mL))
+    return float(c.cost[0]), g_h.sum(axis=0)
 
 
 def optimise_durations(knots: Knots, y: np.ndarray, winds: tuple[float, float], motion_s: float,
                        h0: np.ndarray, maxiter: int = 300, acc_cap: float | None = None) -> np.ndarray:
-    """Knot step times that minimise the smoothness cost (softmax-parametrised, sum fixed).
-
-    The gradient is a forward difference evaluated as one batch of moment solves.
-    """
+    """Knot step times that minimise the smoothness cost (softmax-parametrised, sum fixed)."""
     layout = spline_layout(knots)
     w = np.asarray(winds, dtype=float)
     delta = knot_steps(y, w)
     cycle_s = motion_s + float(knots.dwell_s.sum())
-    K = h0.size
     z0 = np.log(h0 / motion_s)
-    eps = 1e-6
 
     def durations(z: np.ndarray) -> np.ndarray:
-        e = np.exp(z - z.max(axis=-1, keepdims=True))
-        return motion_s * e / e.sum(axis=-1, keepdims=True)
+        e = np.exp(z - z.max())
+        return motion_s * e / e.sum()
 
     def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
-        zb = np.vstack([z, z + eps * np.eye(K)])
-        c = timing_costs(knots, layout, durations(zb), delta, w, cycle_s, acc_cap)
-        return float(c[0]), (c[1:] - c[0]) / eps
+        h = durations(z)
+        c, g = timing_cost_grad(layout, h, delta, w, cycle_s, acc_cap)
+        return c, h * (g - (g @ h) / motion_s)  # through the softmax
 
     res = minimize(fun, z0, jac=True, method='L-BFGS-B', bounds=[(zi - 4.0, zi + 4.0) for zi in z0],
                    options={'maxiter': maxiter})

@@ -75,17 +75,20 @@ class SynthesisParams:
             max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk)
 
 
-WORKER_NICE = 19
+# Nice 10: a thread at nice 0 outweighs the worker about ten to one, so the nodes' own threads
+# (the setpoint stream, the feedback thread) keep their CPU; the motor loop is SCHED_FIFO and
+# outside nice's reach anyway. Nice 19 would give it a fifteenth of that, and on a host shared
+# with other busy work a resynthesis would then crawl for minutes.
+WORKER_NICE = 10
 
 
 def _start_niced(proc: mp.process.BaseProcess) -> None:
-    """Start the worker at the lowest CPU priority, from a thread of its own.
+    """Start the worker at a lower CPU priority (WORKER_NICE), from a thread of its own.
 
     A resynthesis takes a whole core for seconds (its imports alone for one or two), and on the
-    cell's controller it must not take CPU from the motor-rate paths: the setpoint stream and the
-    CAN loop. On Linux the nice value belongs to the thread and a child process inherits its
-    starter's, so the worker runs niced from its first instruction while no thread of this node
-    is slowed.
+    cell's controller it must not take CPU from the motor-rate paths. On Linux the nice value
+    belongs to the thread and a child process inherits its starter's, so the worker runs niced
+    from its first instruction while no thread of this node is slowed.
     """
     failed: list[BaseException] = []
 
