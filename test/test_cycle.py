@@ -22,7 +22,7 @@ def profile():
 
 @pytest.fixture(scope='module')
 def faster_profile():
-    return doc_profile(paper_state(CellRequest(cycle_s=11.0), CONFIG / 'paper_mechanism.yaml'))
+    return doc_profile(paper_state(CellRequest(cycle_s=None), CONFIG / 'paper_mechanism.yaml'))  # auto: about 7 s
 
 
 def run(seq, t0, t1, dt=DT):
