@@ -455,7 +455,7 @@ class _CostParts:
     b: np.ndarray  # velocity on a step: omega(u) = b + p u + q u^2, u in [0, 1]
     p: np.ndarray
     q: np.ndarray
-    u_ext: np.ndarray  # where |omega| has its extremum inside the step
+    u_ext: np.ndarray  # where omega has its extremum inside the step (clipped to the step)
     short: np.ndarray  # (B, C, K, 3) speed below the floor, where the direction is prescribed
     direction: np.ndarray  # (C, K)
     over: np.ndarray  # (B, C, K) knot acceleration above the cap
