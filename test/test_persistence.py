@@ -48,7 +48,7 @@ PUBLISHED = ('source', 'mechanism', 'cycle_s', 'packages_per_minute', 'metrics')
 SMALL = ('population:=16', 'generations:=4')  # a resynthesis of a few seconds
 # Runs this small may miss the cell's requirements (then the node keeps the last good result,
 # test_nodes checks that); these kill tests need resyntheses that succeed, and these seeds do at
-# 16 x 4 (measured with core.cell.run_request on 2026-12-16; seed 2 does not: its profile breaks
+# 16 x 4 (measured with core.cell.run_request on 2026-12-16, again after 8f001cf; seed 2 does not: its profile breaks
 # the acceleration limit). A change of the synthesis may change them: measure again then.
 SEEDS = (1, 3, 4, 5, 6, 7, 8)
 
