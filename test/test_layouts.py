@@ -14,8 +14,9 @@ from .test_cell_path import GENERATED
 from .test_cli_synth import _independent_check
 
 SHARED = Path('/work/shared/layouts')
-# Three representative cases keep the suite within its time (about 15 s each): a shared layout,
-# a raised conveyor (P's clearance on a return that must cross the crate's wall above it) and
+# Three representative cases keep the suite within its time (6-8 s each in the CI runs of
+# 2026-12-16, slow-test line): a shared layout, a raised conveyor (P's clearance on a return that
+# must cross the crate's wall above it) and
 # taller packages (a stage-1 pick whose crank AB would turn between the points, so the next
 # stage-1 candidate is taken). All 3 shared layouts and the 5 generated geometries, with the same
 # independent check, run in `bench/synthesis_bench.py --layouts` (README, Synthesis).

@@ -208,19 +208,27 @@ def moment_matrix(layout: SplineLayout, h: np.ndarray) -> np.ndarray:
     return A.reshape(B, U, U)
 
 
-def solve_moments_full(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Every moment, (B, C, U), for step times h (B, K) and angle steps delta (C, K).
-
-    Each step contributes its part of the classic tridiagonal moment equations
-    h_(k-1) m_(k-1) + 2 (h_(k-1) + h_k) m_k + h_k m_(k+1) = 6 (d_k / h_k - d_(k-1) / h_(k-1)),
-    with zero end slopes at stops.
-    """
+def moment_rhs(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The moment equations' right-hand sides, (B, U, C), for step times h (B, K) and angle steps
+    delta (C, K) of C curves."""
     L, R = layout.left, layout.right
     slope = delta[None, :, :] / h[:, None, :]  # (B, C, K)
     rhs = np.zeros((h.shape[0], delta.shape[0], layout.n_moments))
     rhs[:, :, L] += 6 * slope
     rhs[:, :, R] -= 6 * slope
-    return np.linalg.solve(moment_matrix(layout, h), rhs.transpose(0, 2, 1)).transpose(0, 2, 1)
+    return rhs.transpose(0, 2, 1)
+
+
+def solve_moments_full(layout: SplineLayout, h: np.ndarray, delta: np.ndarray,
+                       A: np.ndarray | None = None) -> np.ndarray:
+    """Every moment, (B, C, U), for step times h (B, K) and angle steps delta (C, K).
+
+    Each step contributes its part of the classic tridiagonal moment equations
+    h_(k-1) m_(k-1) + 2 (h_(k-1) + h_k) m_k + h_k m_(k+1) = 6 (d_k / h_k - d_(k-1) / h_(k-1)),
+    with zero end slopes at stops. A: moment_matrix(layout, h), when the caller has it already.
+    """
+    A = moment_matrix(layout, h) if A is None else A
+    return np.linalg.solve(A, moment_rhs(layout, h, delta)).transpose(0, 2, 1)
 
 
 def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -449,6 +457,7 @@ class _CostParts:
     """The smoothness cost of a batch of step times and what its gradient needs."""
 
     cost: np.ndarray  # (B,)
+    A: np.ndarray  # (B, U, U) the moment equations' matrix
     m: np.ndarray  # (B, C, U) moments
     m0: np.ndarray  # (B, C, K)
     m1: np.ndarray
@@ -463,7 +472,8 @@ class _CostParts:
 
 def _cost_parts(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
                 acc_cap: float | None) -> _CostParts:
-    m = solve_moments_full(layout, h, delta)
+    A = moment_matrix(layout, h)
+    m = solve_moments_full(layout, h, delta, A)
     m0, m1 = m[:, :, layout.left], m[:, :, layout.right]
     hh = h[:, None, :]
     b = delta[None] / hh - hh * (2 * m0 + m1) / 6
@@ -488,7 +498,8 @@ def _cost_parts(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: n
         # A cubic's acceleration is linear on each piece: its peaks are the knot moments.
         over = np.maximum(np.maximum(np.abs(m0), np.abs(m1)) - acc_cap, 0.0)
         cost += REVERSAL_PENALTY * (over**2).sum(axis=(1, 2)) / as_**2
-    return _CostParts(cost=cost, m=m, m0=m0, m1=m1, b=b, p=p, q=q, u_ext=u_ext, short=short, direction=d, over=over)
+    return _CostParts(cost=cost, A=A, m=m, m0=m0, m1=m1, b=b, p=p, q=q, u_ext=u_ext, short=short, direction=d,
+                      over=over)
 
 
 def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray,
@@ -541,7 +552,7 @@ def timing_cost_grad(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, win
     g_m = np.zeros_like(m)
     g_m[:, L] += g_m0  # each of L and R holds a moment once
     g_m[:, R] += g_m1
-    lam = np.linalg.solve(moment_matrix(layout, h[None])[0], g_m.T).T  # (C, U)
+    lam = np.linalg.solve(c.A[0], g_m.T).T  # (C, U)
     # d cost / d h_k through m: lambda . (d r / d h_k - d A / d h_k m).
     lL, lR, mL, mR = lam[:, L], lam[:, R], m[:, L], m[:, R]
     g_h += -6 * delta / h**2 * (lL - lR) - (lL * (2 * mL + mR) + lR * (2 * mR + mL))
