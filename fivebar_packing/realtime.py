@@ -15,6 +15,14 @@ def freeze_long_lived() -> None:
     gc.freeze()
 
 
+def release_long_lived() -> None:
+    """Undo freeze_long_lived as the process ends: what the node held (native objects too, such as
+    ruckig's moves) is collected while the interpreter still runs, rather than left alive into its
+    finalisation, where nanobind reports each such object as a leak."""
+    gc.unfreeze()
+    gc.collect()
+
+
 def realtime_priority(priority: int) -> bool:
     """SCHED_FIFO at `priority` for the calling thread; False where not permitted (it needs root
     or CAP_SYS_NICE: `setcap cap_sys_nice+ep` on the interpreter, or a systemd unit with

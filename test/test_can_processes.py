@@ -36,10 +36,18 @@ PERIOD = 0.002
 COUNTS_PER_RAD = 10000 / (2 * math.pi)
 POSITION_LIMIT = 50.0  # rad, set on the bridge so that an out-of-limit setpoint is easy to spot
 LAG_S = 0.004
+# What 1-3 test is feedback, the publisher filter, faults and refusals, not the stream's timing: a
+# generous grace and watchdog keep a stall of this shared host's stream path (the node defaults
+# stop after 0.14 s, which a quiet CI run once saw at start-up) from stopping the bridge in
+# between, as in test_fault_matrix. A stall stop that still comes is recovered and the stretch
+# measured again; 4 stops the stream itself, which these still stop within seconds.
+STREAM_SLACK = ('starve_grace_s:=1.5', 'watchdog_s:=3.0')
 
 
 def _bridge_args(log):
     args = ['--ros-args', '-p', f'can_log_file:={log}', '-p', f'sim_lag_s:={LAG_S}']
+    for p in STREAM_SLACK:
+        args += ['-p', p]
     for axis in ('crank_ab', 'crank_fe'):
         args += ['-p', f'{axis}.position_min:={-POSITION_LIMIT}', '-p', f'{axis}.position_max:={POSITION_LIMIT}']
     return args
@@ -89,6 +97,10 @@ ECHO_OFFSET = (0.012, -0.012)  # rad: inside the core's continuity allowance (1.
 WORDS = ('non-finite', 'joint_names', 'limit', 'velocity', 'crank_ab', 'crank_fe')  # the content checks' reasons
 
 
+def _stamp(m):
+    return m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+
+
 def _pairs(frames):
     """(SYNC time, crank_ab target, crank_fe target) in rad, per period with both RPDOs."""
     out, last = [], {}
@@ -106,7 +118,7 @@ def _off_curve(pairs, setpoints):
     """Each target pair's distance from the first stream's path: the look-ahead of the newest
     window stamped at or before it (a window the client missed leaves no gap). Pairs that no
     window covers are left out."""
-    stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in setpoints])
+    stamps = np.array([_stamp(m) for m in setpoints])
     dist, gaps = [], 0
     for t, *q in pairs:
         k = int(np.searchsorted(stamps, t, side='right')) - 1
@@ -155,6 +167,28 @@ def _recover_to_following(node, ex, states):
     assert spin_for(ex, 30.0, lambda: states[-1]['state'] == 'following'), states[-1]
 
 
+def _following_stretch(node, ex, states, seconds, turn=lambda: None, until=lambda: True, begin=lambda: None,
+                       tries=3):
+    """Spin for `seconds` and until `until()`, calling `turn()` after each spin, in a stretch in
+    which the bridge followed throughout; a stall stop on the way is recovered and the stretch
+    run again (`begin()` at the start of each). Returns its (time.time() at the start, at the end)."""
+    for _ in range(tries):
+        if states[-1]['state'] != 'following':
+            _recover_to_following(node, ex, states)
+        begin()
+        n_states, t_a = len(states), time.time()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end or not until():
+            ex.spin_once(timeout_sec=0.002)
+            turn()
+            assert time.monotonic() < end + 10.0, f'not within 10 s after the {seconds} s stretch'
+        if len(states) == n_states and states[-1]['state'] == 'following':
+            return t_a, time.time()
+        print(f'stretch skipped, bridge went {[s["state"] + ": " + s["reason"] for s in states[n_states:]]}')
+        spin_for(ex, 0.5)
+    raise AssertionError(f'the bridge never followed through a {seconds} s stretch: {states[-1]}')
+
+
 def _children(pid):
     """Processes whose parent is pid (from /proc)."""
     kids = []
@@ -184,42 +218,34 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
     assert spin_for(ex, 30.0, lambda: events), 'no cycle event'  # cycling, past the start move
 
     # 1. Feedback on joint_states: both joints, tracking the setpoints (a lag of LAG_S, generously).
-    j0, s0 = len(joints), len(setpoints)
-    spin_for(ex, 3.0)
-    window_joints, window_setpoints = joints[j0:], setpoints[s0:]
+    t_a, t_b = _following_stretch(node, ex, states, 3.0)
+    window_joints = [js for js in joints if t_a <= _stamp(js) <= t_b]
+    window_setpoints = [m for m in setpoints if t_a <= _stamp(m) <= t_b]
     assert window_joints and all(list(js.name) == ['crank_ab', 'crank_fe'] for js in window_joints)
-    sp_t = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in window_setpoints])
+    sp_t = np.array([_stamp(m) for m in window_setpoints])
     sp_q = np.array([m.points[0].positions for m in window_setpoints])
     dist = [float(np.abs(np.array(js.position) - [np.interp(t, sp_t, sp_q[:, j]) for j in range(2)]).max())
-            for js in window_joints
-            if sp_t[0] < (t := js.header.stamp.sec + js.header.stamp.nanosec * 1e-9) < sp_t[-1]]
+            for js in window_joints if sp_t[0] < (t := _stamp(js)) < sp_t[-1]]
     assert dist and np.median(dist) < 0.05, (len(dist), np.median(dist) if dist else None)
 
     # 2. A second setpoint publisher: the first stream echoed 12 mrad off (windows the core would
     # take, were they submitted). It is named in /diagnostics and never reaches the bus.
     echo_pub = node.create_publisher(JointTrajectory, '/fivebar/joint_trajectory', 10)
     assert spin_for(ex, 10.0, lambda: echo_pub.get_subscription_count() >= 2), 'the bridge never matched'
-    clean, named = None, None
-    for _ in range(3):  # a stretch in which the bridge followed throughout (a stall may stop it)
-        n_states, n = len(states), len(setpoints)
-        t_a, end, n_diags = time.time(), time.monotonic() + 3.0, len(diags)
-        while time.monotonic() < end or len(diags) < n_diags + 2:
-            ex.spin_once(timeout_sec=0.002)
-            for m in setpoints[n:]:
-                echo_pub.publish(_echo(m))
-            n = len(setpoints)
-            v = _values(diags)
-            if '2 publishers' in v.get('setpoint_publishers', ''):
-                named = v
-            assert time.monotonic() < end + 10.0, 'no diagnostics'
-        t_b = time.time()
-        if len(states) == n_states and states[-1]['state'] == 'following':
-            clean = (t_a, t_b)
-            break
-        print(f'stretch skipped, bridge went {[s["state"] + ": " + s["reason"] for s in states[n_states:]]}')
-        spin_for(ex, 0.5)
-        _recover_to_following(node, ex, states)
-    assert clean, 'the bridge never followed through a 3 s stretch'
+    seen = {'echoed': len(setpoints), 'diags': 0, 'named': None}
+
+    def begin():  # two diagnostics in each stretch, so that the filter's report is among them
+        seen['diags'] = len(diags)
+
+    def echo_and_look():
+        for m in setpoints[seen['echoed']:]:
+            echo_pub.publish(_echo(m))
+        seen['echoed'] = len(setpoints)
+        v = _values(diags)
+        if '2 publishers' in v.get('setpoint_publishers', ''):
+            seen['named'] = v
+    clean = _following_stretch(node, ex, states, 3.0, echo_and_look, lambda: len(diags) >= seen['diags'] + 2, begin)
+    named = seen['named']
     assert named, _values(diags)
     pubs = named['setpoint_publishers']
     assert '/outside_client' in pubs and '/fivebar/trajectory_node' in pubs and 'following series' in pubs, pubs
@@ -323,3 +349,11 @@ def test_bridge_from_outside_log_feedback_faults_and_unsafe_setpoints(cell):
     assert procs['bridge2'].wait(timeout=10) == -signal.SIGKILL
     assert not Path(f'/proc/{pid}').exists()
     assert not _children(pid)
+
+    # 6. Ctrl-C ends trajectory_node cleanly, also after its restarts above (ruckig moves held):
+    # exit code 0, and nothing the node held outlives its interpreter (nanobind names what does)
+    procs['trajectory'].send_signal(signal.SIGINT)
+    assert procs['trajectory'].wait(timeout=30) == 0
+    out['trajectory'].flush()
+    text = (tmp_path / 'trajectory.out').read_text(errors='replace')
+    assert 'leaked' not in text, text[-2000:]

@@ -11,7 +11,7 @@ from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 
-from ..realtime import freeze_long_lived
+from ..realtime import freeze_long_lived, release_long_lived
 
 
 def spin(executor: Executor, node: Node) -> None:
@@ -50,7 +50,8 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
     except RuntimeError as exc:  # rclpy's RCLError: the arguments did not parse
         print(f'{name}: bad --ros-args: {str(exc).split(", at ")[0]}', file=sys.stderr)
         raise SystemExit(2) from None
-    node = None
+    node: Node | None = None
+    executor: Executor | None = None
     try:
         node = make_node()
         executor = make_executor()
@@ -68,6 +69,8 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        node = executor = None
+        release_long_lived()
 
 
 class PolledCallbackGroup(CallbackGroup):
