@@ -1,4 +1,4 @@
-"""ruff on the package and tests, mypy on the core: findings fail the suite."""
+"""ruff on the package, tests and benches, mypy on the package: findings fail the suite."""
 
 import subprocess
 import sys
@@ -14,6 +14,6 @@ def test_ruff():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-def test_mypy_core():
+def test_mypy():
     proc = subprocess.run([str(BIN / 'mypy')], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -14,9 +14,10 @@ import json
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import rclpy
@@ -66,7 +67,10 @@ class CellProbe:
         self._lock = threading.Lock()
         ns = namespace.rstrip('/')
         if watch_stream:
-            self.node.create_subscription(JointTrajectory, f'{ns}/joint_trajectory', self._on_stream,
+            # rclpy calls a callback of two parameters with the message info too (its annotation
+            # names only the one-parameter form)
+            on_stream = cast(Callable[[bytes], None], self._on_stream)
+            self.node.create_subscription(JointTrajectory, f'{ns}/joint_trajectory', on_stream,
                                           QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         self.node.create_subscription(String, f'{ns}/cycle_event', self._on_event, 50)
         self.node.create_subscription(String, f'{ns}/cycle_state', self._on_state, 10)

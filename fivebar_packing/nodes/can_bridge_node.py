@@ -151,9 +151,11 @@ class CanBridgeNode(Node):
         names = tuple(v('joint_names'))
         if len(names) != 2 or len(set(names)) != 2:
             raise ValueError(f'joint_names must be two different names, got {list(names)}')
-        joints = tuple(JointCalibration(name=n, node_id=v(f'{a}.node_id'), counts_per_rev=v(f'{a}.counts_per_rev'),
-                                        gear_ratio=v(f'{a}.gear_ratio'), direction=v(f'{a}.direction'),
-                                        zero_offset=v(f'{a}.zero_offset')) for a, n in zip(AXES, names, strict=True))
+        def joint(a: str, n: str) -> JointCalibration:
+            return JointCalibration(name=n, node_id=v(f'{a}.node_id'), counts_per_rev=v(f'{a}.counts_per_rev'),
+                                    gear_ratio=v(f'{a}.gear_ratio'), direction=v(f'{a}.direction'),
+                                    zero_offset=v(f'{a}.zero_offset'))
+        joints = (joint(AXES[0], names[0]), joint(AXES[1], names[1]))
         lo = tuple(v(f'{a}.position_min') for a in AXES)
         hi = tuple(v(f'{a}.position_max') for a in AXES)
         for a, low, high in zip(AXES, lo, hi, strict=True):

@@ -280,11 +280,14 @@ class SynthesisNode(Node):
         finished = self._done.wait(WORKER_TIMEOUT_S)
         with self._lock:
             outcome = self._outcome
+        kind: str
+        payload: Any
         if not finished or outcome is None:
             proc.terminate()
-            outcome = ('error', f'the worker gave no result within {WORKER_TIMEOUT_S:.0f} s')
+            kind, payload = 'error', f'the worker gave no result within {WORKER_TIMEOUT_S:.0f} s'
+        else:
+            kind, payload = outcome
         proc.join(timeout=5.0)
-        kind, payload = outcome
         try:
             if kind != 'done':
                 raise RuntimeError(payload)
