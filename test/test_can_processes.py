@@ -5,8 +5,8 @@ Behaviour only, never host timing: bring-up as the log shows it, feedback on joi
 fault on one axis stops both (the log's targets and TPDO positions stand still until the fault
 reset), recover resumes cycling, unsafe setpoints are refused with a reason in /diagnostics and
 never reach the bus, a second setpoint publisher is named in /diagnostics and its windows never
-reach the bus, and a bridge killed with SIGKILL leaves nothing running. Deadlines are generous:
-only a hang fails them.
+reach the bus, a bridge killed with SIGKILL leaves nothing running, and trajectory_node ends on
+Ctrl-C with exit code 0. Deadlines are generous: only a hang fails them.
 """
 
 import json
@@ -37,10 +37,11 @@ COUNTS_PER_RAD = 10000 / (2 * math.pi)
 POSITION_LIMIT = 50.0  # rad, set on the bridge so that an out-of-limit setpoint is easy to spot
 LAG_S = 0.004
 # What 1-3 test is feedback, the publisher filter, faults and refusals, not the stream's timing: a
-# generous grace and watchdog keep a stall of this shared host's stream path (the node defaults
-# stop after 0.14 s, which a quiet CI run once saw at start-up) from stopping the bridge in
-# between, as in test_fault_matrix. A stall stop that still comes is recovered and the stretch
-# measured again; 4 stops the stream itself, which these still stop within seconds.
+# generous grace and watchdog keep a stall of this shared host's stream path from stopping the
+# bridge in between, as in test_fault_matrix (the node defaults stop it after 0.1 s without a
+# fresh setpoint, which CI's run of ca14521 most likely met at start-up). A stall stop that still
+# comes is recovered and the stretch measured again; 4 stops the stream itself, and these stop
+# the bridge within seconds.
 STREAM_SLACK = ('starve_grace_s:=1.5', 'watchdog_s:=3.0')
 
 

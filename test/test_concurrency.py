@@ -23,9 +23,10 @@ from .rclpy_harness import stop_process
 
 BIN = Path(sys.executable).parent
 DOUBLE = ['pick:P', 'place:M', 'pick:P', 'place:N']
-# The bridge's grace and watchdog (cell file: 0.04 s past a 0.1 s look-ahead, 0.2 s) raised to
-# seconds: a resynthesis that held the stream up would still stop the cell, a stall of this shared
-# host's stream path (its length is bench/cell_bench.py's to measure) no longer does.
+# The bridge's grace and watchdog raised to seconds (the cell file's: a quick stop 0.04 s after
+# the 0.1 s look-ahead runs out, or 0.2 s without a fresh setpoint): a resynthesis that held the
+# stream up would still stop the cell; a stall of this shared host's stream path (how long they
+# last is bench/cell_bench.py's to measure) no longer does.
 STREAM_SLACK = ['-p', 'starve_grace_s:=1.5', '-p', 'watchdog_s:=3.0']
 
 
