@@ -81,6 +81,47 @@ def test_full_crate_pauses_at_p_until_resumed(profile):
     assert_within_limits(np.concatenate([ts, ts2, ts3]), np.concatenate([pos, pos2, pos3], axis=1))
 
 
+def test_a_full_crate_is_emptied_by_resume_alone(profile):
+    """A fault while paused (hold_at), a stop, a start or a restart after the last place: the
+    crate stays full, the cranks end at rest at P, no package goes in until resume."""
+    crate = CrateConfig(rows=1, layers=1)  # 2 packages per crate
+    seq = CellSequencer(LIMITS, crate)
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    ts, _, _ = run(seq, 0.0, 2.5 * profile.cycle_s)
+    assert seq.phase == Phase.PAUSED and seq.in_crate == 2
+    at_p = seq.setpoint(ts[-1]).pos
+    seq.hold_at(ts[-1], at_p + 0.001)  # the bridge faulted and came back ready where the drives are
+    assert seq.phase == Phase.PAUSED and seq.crate_full
+    seq.stop(ts[-1])
+    seq.start(ts[-1])  # a start instead of resume: back to P, and paused there
+    ts2, pos2, events = run(seq, ts[-1] + DT, ts[-1] + 10.0)
+    assert events == [] and seq.phase == Phase.PAUSED and seq.in_crate == 2
+    np.testing.assert_allclose(pos2[:, -1], at_p, atol=1e-9)
+    assert seq.resume(ts2[-1])
+    _, _, events = run(seq, ts2[-1] + DT, ts2[-1] + 2.5 * profile.cycle_s)
+    assert [e for _, e in events] == ['pick:P', 'place:M', 'pick:P', 'place:N']
+    assert seq.phase == Phase.PAUSED and seq.in_crate == 2 and seq.packages == 4
+
+    # a fault between the last place (at N) and P, and the restart from where the drives stopped
+    seq = CellSequencer(LIMITS, crate)
+    seq.offer_profile(profile)
+    seq.start(0.0)
+    t = 0.0
+    while not seq.crate_full:
+        t += DT
+        seq.advance(t)
+    t += 0.5
+    seq.advance(t)
+    assert seq.phase == Phase.CYCLING  # on the way back to P
+    stopped = seq.setpoint(t).pos
+    seq.hold_at(t, stopped)
+    seq.start(t + 0.3, stopped, np.zeros(2))
+    ts4, pos4, events = run(seq, t + DT, t + 15.0)
+    assert events == [] and seq.phase == Phase.PAUSED and seq.in_crate == 2
+    assert_within_limits(ts4, pos4)
+
+
 def test_new_profile_taken_only_at_the_boundary(profile, faster_profile):
     seq = CellSequencer(LIMITS, CrateConfig(rows=10, layers=10))
     seq.offer_profile(profile)

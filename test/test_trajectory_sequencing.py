@@ -264,6 +264,28 @@ def test_a_full_crate_pauses_at_p_until_resumed(sim, raw_profile):
     assert s.suction_values() == [True, False] * 4
 
 
+def test_a_bridge_fault_while_paused_leaves_the_cell_paused_for_resume(sim, raw_profile):
+    """The crate full, the cranks at P: a drive fault and its recovery (ready at the fed-back
+    position) keep the cell paused with the crate full, and resume (packing_cell's, in simulation)
+    goes on with an empty one."""
+    s = sim(crate_rows=1, crate_layers=1)
+    s.node._on_profile(raw_profile)
+    assert s.run(30.0, until=lambda ev: len(ev) >= 4) == DOUBLE
+    s.run(5.0)
+    assert s.state()['state'] == 'paused'
+    at_p = s.node.seq.setpoint(s.node.stream_time).pos
+    s.bridge('fault')
+    assert s.run(1.0) == [] and s.state()['state'] == 'paused'
+    s.bridge('ready', list(at_p + 0.001))
+    assert s.run(5.0) == []
+    st = s.state()
+    assert (st['state'], st['crate_fill'], st['crate_full']) == ('paused', 2, True)
+    r = s.call('resume')
+    assert r.success and r.message == 'resumed with an empty crate'
+    assert s.run(30.0, until=lambda ev: len(ev) >= 4) == DOUBLE
+    assert s.state()['packages_placed'] == 4
+
+
 def test_a_missed_deadline_resynchronises_the_stream_without_changing_the_plan(sim, raw_profile):
     s = sim()
     s.node._on_profile(raw_profile)

@@ -129,9 +129,9 @@ class CellSequencer:
         sp = self.setpoint(now)
         p = sp.pos if pos is None else np.asarray(pos, dtype=float)
         v = sp.vel if vel is None else np.asarray(vel, dtype=float)
+        # A full crate stays full (only resume empties it): the move ends paused at P.
         self._begin_move_to_cycle(now, p, v, sp.acc if pos is None else np.zeros(2))
         self.phase = Phase.STARTING
-        self.crate_full = False
 
     def stop(self, now: float) -> None:
         """Bring both cranks to rest together, then hold."""
@@ -145,9 +145,10 @@ class CellSequencer:
 
     def hold_at(self, now: float, pos: np.ndarray) -> None:
         """Hold at pos from now on, without a move: the drives were stopped by something else
-        (a fault on the bus), and pos is where they are."""
+        (a fault on the bus), and pos is where they are. Paused stays paused: the crate is still
+        full, and resume is still what goes on."""
         self._seg = _Segment(t0=now, kind='hold', hold=np.asarray(pos, dtype=float).copy())
-        if self.phase != Phase.IDLE:
+        if self.phase not in (Phase.IDLE, Phase.PAUSED):
             self.phase = Phase.HOLDING
 
     def resume(self, now: float) -> bool:
@@ -227,9 +228,13 @@ class CellSequencer:
                     self._seg = _Segment(t0=end, kind='hold', hold=p)
                     self.phase = Phase.PAUSED if self.phase == Phase.PAUSED else Phase.HOLDING
                     break
-                self._seg = _Segment(t0=end, kind='cycle', profile=seg.profile, offset=seg.offset)
-                self.phase = Phase.CYCLING
-                events += self._advance_cycle(end, now, include_last=True)
+                assert seg.profile is not None and seg.offset is not None
+                if self.crate_full:  # a start or restart with the crate still full: wait at P
+                    self._pause_at_p(end, self._cycle_setpoint(seg.profile, seg.offset, 0.0))
+                else:
+                    self._seg = _Segment(t0=end, kind='cycle', profile=seg.profile, offset=seg.offset)
+                    self.phase = Phase.CYCLING
+                    events += self._advance_cycle(end, now, include_last=True)
             elif seg.kind == 'cycle':
                 events += self._advance_cycle(last, now, include_last=False)
             else:
@@ -265,12 +270,7 @@ class CellSequencer:
             seg.t0 = end
             start = self._cycle_setpoint(seg.profile, seg.offset, 0.0)
             if self.crate_full:
-                if np.abs(start.vel).max() > 1e-9:  # P is no stop point: brake first
-                    self._seg = _Segment(t0=end, kind='move', then='hold',
-                                         move=stop_from(start.pos, start.vel, start.acc, self.limits))
-                else:
-                    self._seg = _Segment(t0=end, kind='hold', hold=start.pos)
-                self.phase = Phase.PAUSED
+                self._pause_at_p(end, start)
                 return events
             if self._pending is not None:
                 self.profile, self._pending = self._pending, None
@@ -278,6 +278,16 @@ class CellSequencer:
                 self.phase = Phase.STARTING
                 return events
             last, include_last = end, True
+
+    def _pause_at_p(self, t: float, start: Setpoint) -> None:
+        """The crate is full: come to rest at the cycle start P from `start`, its setpoint at t,
+        and wait there for resume."""
+        if np.abs(start.vel).max() > 1e-9:  # P is no stop point: brake first
+            self._seg = _Segment(t0=t, kind='move', then='hold', move=stop_from(start.pos, start.vel, start.acc,
+                                                                               self.limits))
+        else:
+            self._seg = _Segment(t0=t, kind='hold', hold=start.pos)
+        self.phase = Phase.PAUSED
 
     def _count(self, name: str) -> None:
         self.last_event = name
