@@ -17,6 +17,17 @@ from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
+# The CAN bridge's starve grace and watchdog for tests that judge something other than the stream's
+# timing: seconds, where the cell file has 0.04 s past the look-ahead and 0.2 s without a fresh
+# setpoint, so that a stall of this shared host's stream path does not stop the bridge in the
+# middle of what is tested; a stream held up for seconds still does.
+STREAM_SLACK = {'starve_grace_s': 1.5, 'watchdog_s': 3.0}
+
+
+def ros_params(params: dict[str, Any]) -> list[str]:
+    """`-p name:=value` arguments (after --ros-args) for params."""
+    return [a for k, v in params.items() for a in ('-p', f'{k}:={v}')]
+
 
 class Harness:
     """Nodes under test and probe nodes, spun by one MultiThreadedExecutor on a thread."""

@@ -28,7 +28,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .rclpy_harness import interrupt_all, outside_client, spin_for
+from .rclpy_harness import STREAM_SLACK, interrupt_all, outside_client, ros_params, spin_for
 from .test_nodes import LATCHED
 
 BIN = Path(sys.executable).parent
@@ -36,19 +36,16 @@ PERIOD = 0.002
 COUNTS_PER_RAD = 10000 / (2 * math.pi)
 POSITION_LIMIT = 50.0  # rad, set on the bridge so that an out-of-limit setpoint is easy to spot
 LAG_S = 0.004
-# What 1-3 test is feedback, the publisher filter, faults and refusals, not the stream's timing: a
-# generous grace and watchdog keep a stall of this shared host's stream path from stopping the
-# bridge in between, as in test_fault_matrix (the node defaults stop it after 0.1 s without a
-# fresh setpoint, which CI's run of ca14521 most likely met at start-up). A stall stop that still
-# comes is recovered and the stretch measured again; 4 stops the stream itself, and these stop
-# the bridge within seconds.
-STREAM_SLACK = ('starve_grace_s:=1.5', 'watchdog_s:=3.0')
+# What 1-3 test is feedback, the publisher filter, faults and refusals, not the stream's timing:
+# the bridge runs with STREAM_SLACK (the node defaults stop it after 0.1 s without a fresh
+# setpoint, which CI's run of ca14521 most likely met at start-up). A stall stop that still comes
+# is recovered and the stretch measured again; 4 stops the stream itself, and the slack's
+# seconds still stop the bridge.
 
 
 def _bridge_args(log):
     args = ['--ros-args', '-p', f'can_log_file:={log}', '-p', f'sim_lag_s:={LAG_S}']
-    for p in STREAM_SLACK:
-        args += ['-p', p]
+    args += ros_params(STREAM_SLACK)
     for axis in ('crank_ab', 'crank_fe'):
         args += ['-p', f'{axis}.position_min:={-POSITION_LIMIT}', '-p', f'{axis}.position_max:={POSITION_LIMIT}']
     return args

@@ -19,15 +19,10 @@ from std_srvs.srv import Trigger
 
 from fivebar_packing.cli.probe import CellProbe
 
-from .rclpy_harness import stop_process
+from .rclpy_harness import STREAM_SLACK, ros_params, stop_process
 
 BIN = Path(sys.executable).parent
 DOUBLE = ['pick:P', 'place:M', 'pick:P', 'place:N']
-# The bridge's grace and watchdog raised to seconds (the cell file's: a quick stop 0.04 s after
-# the 0.1 s look-ahead runs out, or 0.2 s without a fresh setpoint): a resynthesis that held the
-# stream up would still stop the cell; a stall of this shared host's stream path (how long they
-# last is bench/cell_bench.py's to measure) no longer does.
-STREAM_SLACK = ['-p', 'starve_grace_s:=1.5', '-p', 'watchdog_s:=3.0']
 
 
 @pytest.mark.slow
@@ -39,11 +34,13 @@ def test_resynthesis_in_a_tight_loop_leaves_the_cycle_going(tmp_path, monkeypatc
     out = ''
     try:
         client = probe.node.create_client(Trigger, '/fivebar/synthesis/resynthesize')
+        # STREAM_SLACK: a host stall no longer stops the cell, a resynthesis that held the stream
+        # up for seconds still would
         with (tmp_path / 'cell.out').open('w') as f:  # a file: a pipe nobody reads fills and blocks the cell
             cell = subprocess.Popen([str(BIN / 'packing_cell'), '--plain', '--log-dir', str(tmp_path / 'logs'),
                                      '--ros-args', '-p', f'can_log_file:={tmp_path / "can.log"}',
                                      '-p', f'state_dir:={tmp_path / "state"}', '-p', 'population:=40',
-                                     '-p', 'generations:=30', *STREAM_SLACK],
+                                     '-p', 'generations:=30', *ros_params(STREAM_SLACK)],
                                     env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             probe.wait(lambda r: len(r.events) >= 2, 120.0, 'cycling')

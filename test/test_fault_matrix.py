@@ -23,7 +23,7 @@ from std_srvs.srv import Trigger
 from fivebar_packing.nodes.can_bridge_node import CanBridgeNode
 from fivebar_packing.nodes.trajectory_node import TrajectoryNode
 
-from .rclpy_harness import Harness, wait_for
+from .rclpy_harness import STREAM_SLACK, Harness, wait_for
 from .test_nodes import LATCHED, _synthesis
 
 RATE = 50  # Hz: in one test process with the nodes and the probes, a low rate keeps timing slack
@@ -32,7 +32,6 @@ RATE = 50  # Hz: in one test process with the nodes and the probes, a low rate k
 # CI host) from stopping the cell before a fault is injected. What is tested is the fault
 # handling, not the stream timing; a stall stop that beats an injection is recovered and retried.
 LOOKAHEAD_S = 0.5
-STREAM_SLACK = dict(starve_grace_s=1.5, watchdog_s=3.0)
 STALL_WORDS = ('starved', 'watchdog')  # the bridge's reasons for a stream stall
 
 # (injection in the simulated drive, its arguments, the undo, words the fault reason must hold)
