@@ -33,3 +33,13 @@ def realtime_priority(priority: int) -> bool:
         return True
     except (AttributeError, OSError):
         return False
+
+
+def name_native_thread(name: str) -> None:
+    """The calling thread's name as the OS shows it (top -H, ps -L, /proc/*/task/*/comm; at most
+    15 bytes): Python's thread names stay inside Python, and a CPU figure per thread needs them."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(15, name.encode()[:15])  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass

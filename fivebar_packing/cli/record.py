@@ -47,10 +47,13 @@ from ..record.conventions import QosOffer, TopicSpec, topic_spec
 from ..record.recording import BRIDGE_STATE, SETPOINTS, TOPICS, Recording, full_name
 from ..record.ring import FaultRing
 from ..record.writer import COMPRESSION, Message, RecordingExistsError, RecordingFullError, RotatingWriter, repair
-from ..ros.spin import NewestTaker, spin_once
+from ..ros.spin import PolledTaker, spin_once
 from ..ros.transport import this_host_only
 
 DISCOVERY_PERIOD_S = 0.2
+# How often the topics' queues are emptied into the recording (not a callback per message);
+# request_qos's depths hold what comes between (joint_states: 125 Hz, about 6 a take).
+TAKE_HZ = 20.0
 
 
 def qos_offer(profile: QoSProfile) -> QosOffer:
@@ -69,8 +72,9 @@ def request_qos(offers: list[QoSProfile], topic: str) -> QoSProfile:
     as the bridge takes it, so that the 500 Hz writer never keeps or resends a sample for us."""
     reliable = all(o.reliability == ReliabilityPolicy.RELIABLE for o in offers) and topic != SETPOINTS
     latched = all(o.durability == DurabilityPolicy.TRANSIENT_LOCAL for o in offers)
-    # a deep queue: the executor takes bursts (the stream at 500 Hz) while this thread is busy
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1 if latched else 200,
+    # deep queues: taken TAKE_HZ times a second, in bursts; a latched topic's few transitions
+    # between two takes are all kept too (a fault followed at once by a recover)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10 if latched else 200,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
@@ -83,7 +87,7 @@ class Recorder(Node):
         super().__init__('fivebar_record', context=context)
         self.ns, self.out = ns, out
         self.setpoints_hz = setpoints_hz  # decimated: the stream taken newest-only (twice this rate)
-        self._newest: NewestTaker | None = None
+        self._takers: list[PolledTaker] = []
         self.pending = {full_name(ns, t): (t, ty) for t, ty in topics}
         self.subscribed: list[str] = []
         self._bridge_state = ''
@@ -102,11 +106,14 @@ class Recorder(Node):
             if rel == SETPOINTS and self.setpoints_hz:
                 # not a callback per 500 Hz message (a third of a core): the newest, taken twice per slot
                 # of the decimation (Recording keeps one per slot, so the timer's jitter loses none)
-                self._newest = NewestTaker(self, _type_of(type_name), name, 2 * self.setpoints_hz,
-                                           self._taker(name, False))
+                self._takers.append(PolledTaker(self, _type_of(type_name), name, 2 * self.setpoints_hz,
+                                                self._taker(name, False)))
             else:
-                self.create_subscription(_type_of(type_name), name, self._taker(name, rel == BRIDGE_STATE),
-                                         request_qos(offers, rel), raw=True)
+                # every message, in order, but taken in batches by a timer: a callback each
+                # (joint_states at 125 Hz) kept this process's executor waking 150 times a second
+                self._takers.append(PolledTaker(self, _type_of(type_name), name, TAKE_HZ,
+                                                self._taker(name, rel == BRIDGE_STATE),
+                                                qos=request_qos(offers, rel), newest_only=False))
             self.subscribed.append(name)
 
     def _taker(self, name: str, bridge_state: bool) -> Any:

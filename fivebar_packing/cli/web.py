@@ -32,7 +32,6 @@ from typing import Any
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -40,7 +39,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..ros.cdr import cdr_to_trajectory, peek_stamp
 from ..ros.messages import MessageError, msg_to_profile, stamp_seconds
-from ..ros.spin import NewestTaker, spin_once
+from ..ros.spin import PolledTaker, spin_once
 from ..ros.transport import this_host_only
 from ..web.access import Access, TokenError, load_token, parse_http
 from ..web.server import COMMANDS, Answer, PageServer, serve
@@ -52,7 +51,6 @@ SERVICE_TIMEOUT_S = 10.0  # a service that has not answered by then gets a 504
 WATCH_LINGER_S = 5.0  # the plots' topics are followed this long after the last page update
 # Keep-last 5, best effort, as the bridge takes the stream: the newest is all a view needs, and a
 # best-effort reader never makes a publisher resend. joint_states as fivebar-monitor reads them.
-STREAM_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
 SETPOINT_SAMPLES_HZ = 50.0  # the setpoint stream as the plots sample it (CellView pairs it with the feedback)
 
 
@@ -157,16 +155,15 @@ class RosSide:
         want = time.monotonic() < self.watched_until
         if want and not self._fast:
             # the stream at the plots' sample rate, newest only: not a callback per 500 Hz message
+            # and joint_states (125 Hz) the same way: the plots pair each setpoint with feedback
             self._fast = [
-                NewestTaker(self.node, JointTrajectory, f'{self.ns}/joint_trajectory', SETPOINT_SAMPLES_HZ,
+                PolledTaker(self.node, JointTrajectory, f'{self.ns}/joint_trajectory', SETPOINT_SAMPLES_HZ,
                             self._on_stream),
-                self.node.create_subscription(JointState, f'{self.ns}/joint_states', self._on_joints, STREAM_QOS)]
+                PolledTaker(self.node, JointState, f'{self.ns}/joint_states', SETPOINT_SAMPLES_HZ,
+                            lambda msg, _: self._on_joints(msg), raw=False)]
         elif not want and self._fast:
-            for sub in self._fast:
-                if isinstance(sub, NewestTaker):
-                    sub.destroy()
-                else:
-                    self.node.destroy_subscription(sub)
+            for taker in self._fast:
+                taker.destroy()
             self._fast = []
 
     def _spin(self) -> None:

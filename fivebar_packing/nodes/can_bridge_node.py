@@ -53,7 +53,6 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.time import Time as RosTime
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -64,10 +63,10 @@ from ..config import shipped_config
 from ..drives.bridge import BridgeConfig, BridgeState, BringUpError, CanBridge, SimSpec
 from ..drives.setpoints import JointCalibration, JointLimits, SetpointError
 from ..motion.trajectory import JOINTS
-from ..realtime import realtime_priority
+from ..realtime import name_native_thread, realtime_priority
 from ..ros import params as prm
+from ..ros.cdr import JointStateCdr
 from ..ros.diagnostics import diagnostic_status
-from ..ros.messages import joint_state_msg
 from ..ros.spin import PolledCallbackGroup, run_node
 from ..ros.streams import SetpointStreams
 from ..ros.windows import raw_to_window
@@ -144,6 +143,7 @@ class CanBridgeNode(LifecycleNode):
         sim = SimSpec(lag_s=self.get_parameter('sim_lag_s').value) if self.simulate else None
         self._feedback_period = 1.0 / self.get_parameter('joint_states_rate_hz').value
         self._last_feedback_time = 0.0
+        self._joint_cdr = JointStateCdr(self.cfg.names)  # joint_states, serialised from a template
         self.stream_count = 0  # setpoint messages taken (diagnostics: the stream rate)
         self._stream_mark = (time.monotonic(), 0)
         self._take_interval = 0.008
@@ -317,6 +317,7 @@ class CanBridgeNode(LifecycleNode):
 
     # -- the feedback thread -----------------------------------------------------------------------
     def _run(self) -> None:
+        name_native_thread('bridge-feedback')
         realtime_priority(FEEDBACK_PRIORITY)
         if self._autostart:
             try:
@@ -332,10 +333,13 @@ class CanBridgeNode(LifecycleNode):
         while self._running:
             self._serve_requests()
             now = time.monotonic()
-            if now >= next_take and self._active:
+            # what falls due within half a take interval is done in this wake too: one wake
+            # for both where their periods nearly meet (each wake costs the GIL and a snapshot)
+            soon = now + 0.5 * self._take_interval
+            if soon >= next_take and self._active:
                 self._take_setpoints()
                 next_take = now + self._take_interval
-            if now >= next_feedback:
+            if soon >= next_feedback:
                 self._publish_joint_states(self.bridge.poll())
                 next_feedback += self._feedback_period
                 if next_feedback < now:
@@ -457,10 +461,11 @@ class CanBridgeNode(LifecycleNode):
         if t == self._last_feedback_time:
             return
         self._last_feedback_time = t
-        stamp = RosTime(nanoseconds=round(t * 1e9)).to_msg()
+        if self._joint_cdr.names != self.cfg.names:
+            self._joint_cdr = JointStateCdr(self.cfg.names)
         try:
-            self.joint_pub.publish(joint_state_msg(stamp, self.cfg.names, [a.position for a in axes],
-                                                   [a.velocity for a in axes]))
+            self.joint_pub.publish(self._joint_cdr.encode(round(t * 1e9), [a.position for a in axes],
+                                                          [a.velocity for a in axes]))
         except Exception:  # the context went down (Ctrl-C)
             pass
 

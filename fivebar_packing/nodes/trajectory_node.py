@@ -15,7 +15,8 @@ Topics (relative; /fivebar by default):
   suction           out  std_msgs/Bool, true from the pick at P, false from the place at M/N.
                          Transient local, depth 1 (late subscribers learn the current state).
   cycle_state       out  std_msgs/String JSON at 5 Hz: state, cycles, packages placed, crate fill.
-  markers           out  visualization_msgs/MarkerArray at markers_rate_hz (20): the linkage at the
+  markers           out  visualization_msgs/MarkerArray at markers_rate_hz (20) while anything
+                         subscribes (checked at 5 Hz; nothing is computed for no view): the linkage at the
                          fed-back crank angles (at the setpoints while joint_states is silent), the
                          packages in the crate and the one in the suction cup; once a second and
                          with each new mechanism or profile also the desired path with key points
@@ -27,7 +28,9 @@ Topics (relative; /fivebar by default):
   mechanism         in   std_msgs/String JSON from synthesis_node (transient local, depth 1):
                          the mechanism and desired path the markers draw.
   crank_profile     in   transient local, depth 1 (from synthesis_node).
-  joint_states      in   sensor_msgs/JointState feedback, used by start.
+  joint_states      in   sensor_msgs/JointState feedback, used by start, the take-up check and the
+                         markers. Best effort, depth 1, taken newest-only where it is used (at
+                         5 Hz, and at the markers' rate while a view is open), no callback a message.
   can_bridge/state  in   std_msgs/String JSON from can_bridge_node (transient local, depth 1).
                          "fault": hold where the setpoints are (the drives stop on their own);
                          "ready" (drives enabled at `position`): hold there, and if the cell was
@@ -72,12 +75,12 @@ from ..cell.scene import Scene, doc_path, make_scene
 from ..cell.sequencer import CellSequencer, CrateConfig, Phase
 from ..linkage.kinematics import mechanism_from_dict
 from ..motion.trajectory import JOINTS, LimitError, ServoLimits
-from ..realtime import realtime_priority
+from ..realtime import name_native_thread, realtime_priority
 from ..ros import params as prm
 from ..ros.cdr import SetpointsCdr
 from ..ros.markers import scene_markers, scene_static_markers
 from ..ros.messages import MessageError, raw_to_profile
-from ..ros.spin import StartRefusedError, run_node
+from ..ros.spin import NEWEST_ONLY, PolledCallbackGroup, StartRefusedError, run_node
 from ..ros.streams import stream_identity
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -170,6 +173,7 @@ class TrajectoryNode(Node):
         prm.str_param(self, 'markers_frame', 'fivebar', "markers' frame_id: the paper's XOY frame, in m",
                       read_only=True)
         self._markers_timer: Any = None
+        self._markers_timer_hz = 0
         self.params = self._read_parameters()
 
         self._lock = threading.Lock()
@@ -213,7 +217,11 @@ class TrajectoryNode(Node):
         # the profile holding the GIL, for several motor periods in which the stream cannot run
         self.create_subscription(JointTrajectory, 'crank_profile', self._on_profile, LATCHED, callback_group=group,
                                  raw=True)
-        self.create_subscription(JointState, 'joint_states', self._on_feedback, 10, callback_group=group)
+        # joint_states (125 Hz) is taken, newest only, where it is used (the markers, a start, the
+        # state timer's take-up check) rather than by an executor callback per message, which woke
+        # this node's executor 125 times a second for a figure read at most 20 times a second.
+        self._joint_states = self.create_subscription(JointState, 'joint_states', lambda _: None, NEWEST_ONLY,
+                                                      callback_group=PolledCallbackGroup())
         self.create_subscription(String, 'can_bridge/state', self._on_bridge_state, BRIDGE_STATE_QOS,
                                  callback_group=group)
         self._view_group = MutuallyExclusiveCallbackGroup()
@@ -292,6 +300,14 @@ class TrajectoryNode(Node):
         except (MessageError, LimitError) as exc:
             self.get_logger().error(f'crank profile refused, the running one continues: {exc}')
 
+    def _take_feedback(self) -> None:
+        """The newest joint_states message since the last take, if any (executor threads only)."""
+        newest = None
+        while (taken := self._joint_states.handle.take_message(JointState, False)) is not None:
+            newest = taken[0]
+        if newest is not None:
+            self._on_feedback(newest)
+
     def _on_feedback(self, msg: JointState) -> None:
         try:
             idx = [list(msg.name).index(n) for n in self.params.joint_names]
@@ -325,18 +341,28 @@ class TrajectoryNode(Node):
         self._scene = scene
 
     def _set_markers_rate(self) -> None:
-        """(Re)create the markers timer at markers_rate_hz; none at 0."""
+        """(Re)create the markers timer at markers_rate_hz while anyone subscribes; none at 0.
+
+        The state timer calls this again when a subscriber comes or goes: with no view open the
+        scene is neither computed nor converted (rclpy converts a MarkerArray holding the GIL).
+        """
+        rate = self.params.markers_rate_hz if self.markers_pub.get_subscription_count() > 0 else 0
         if self._markers_timer is not None:
+            if rate == self._markers_timer_hz:
+                return
             self.destroy_timer(self._markers_timer)
             self._markers_timer = None
-        if self.params.markers_rate_hz > 0:
-            self._markers_timer = self.create_timer(1.0 / self.params.markers_rate_hz, self._publish_markers,
+        self._markers_timer_hz = rate
+        if rate > 0:
+            self._static_sent = None  # a new view gets the static markers at once
+            self._markers_timer = self.create_timer(1.0 / rate, self._publish_markers,
                                                     callback_group=self._view_group)
 
     def _publish_markers(self) -> None:
         scene = self._scene
         if scene is None:
             return
+        self._take_feedback()
         fresh = self._feedback is not None and self._mono() - self._feedback_at < FEEDBACK_FRESH_S
         with self._lock:
             theta = self._feedback[0] if fresh and self._feedback is not None else \
@@ -370,6 +396,7 @@ class TrajectoryNode(Node):
 
     # -- services -----------------------------------------------------------------------------
     def _do_start(self) -> str:
+        self._take_feedback()
         with self._lock:
             fb = self._feedback
             at_rest = self.seq.phase in (Phase.IDLE, Phase.HOLDING)
@@ -407,6 +434,9 @@ class TrajectoryNode(Node):
         return response
 
     def _publish_state(self) -> None:
+        self._take_feedback()
+        if (self._markers_timer is None) == (self.markers_pub.get_subscription_count() > 0):
+            self._set_markers_rate()  # a view came or went
         with self._lock:
             doc = self.seq.state()
             self._check_taken_up()
@@ -422,6 +452,7 @@ class TrajectoryNode(Node):
     # -- the stream -----------------------------------------------------------------------------
     def _stream(self) -> None:
         """The stream thread: wait for each period's deadline on the clock, then step()."""
+        name_native_thread('setpoint-stream')
         if not realtime_priority(STREAM_PRIORITY):
             self.get_logger().info('setpoint stream on ordinary scheduling (SCHED_FIFO needs CAP_SYS_NICE)')
         period = self._period

@@ -104,6 +104,122 @@ class SetpointsCdr:
         return out
 
 
+# -- sensor_msgs/JointState, written from a template ----------------------------------------------
+class JointStateCdr:
+    """sensor_msgs/JointState with these joint names and no effort, serialised by patching the
+    stamp and the doubles into a template: the bridge publishes joint_states at 125 Hz, and
+    building the Python message for rclpy to convert cost it several times the publish itself."""
+
+    def __init__(self, names: tuple[str, ...]):
+        w = _CdrWriter()
+        w.i32(0)
+        w.u32(0)
+        w.string('')  # frame_id
+        w.u32(len(names))
+        for name in names:
+            w.string(name)
+        zeros = np.zeros(len(names))
+        self._pos_at, self._vel_at = w.doubles(zeros), w.doubles(zeros)
+        w.doubles(())  # effort
+        self.names = tuple(names)
+        self._template = bytes(w.buf)
+        self._fmt = f'<{len(names)}d'
+
+    def encode(self, stamp_ns: int, pos: Any, vel: Any) -> bytes:
+        buf = bytearray(self._template)
+        struct.pack_into('<iI', buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+        struct.pack_into(self._fmt, buf, self._pos_at, *pos)
+        struct.pack_into(self._fmt, buf, self._vel_at, *vel)
+        return bytes(buf)
+
+
+# -- a stream of same-shaped messages, read with one gather -----------------------------------
+class TrajectoryArrays(NamedTuple):
+    """A JointTrajectory whose points all carry as many positions (velocities, accelerations) as
+    each other, as arrays: t (points,) is time_from_start in s, pos/vel/acc (points, values)."""
+
+    stamp: tuple[int, int]
+    frame_id: str
+    joint_names: list[str]
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+
+
+class RaggedError(ValueError):
+    """The points do not all carry the same number of positions, velocities or accelerations."""
+
+
+class _Layout(NamedTuple):
+    lengths_at: np.ndarray  # byte offsets of every sequence length in the points, (fields, 4)
+    lengths: np.ndarray  # their values (<u4)
+    doubles_at: tuple[np.ndarray, np.ndarray, np.ndarray]  # per field (points * values * 8,)
+    widths: tuple[int, int, int]
+    tfs_at: np.ndarray  # time_from_start (points * 8,): sec i32, nanosec u32
+
+
+_LAYOUTS: dict[tuple[int, bytes], _Layout] = {}
+_MAX_LAYOUTS = 8
+
+
+def trajectory_arrays(raw: bytes) -> TrajectoryArrays:
+    """cdr_to_trajectory as arrays, for a stream of messages of one shape (the setpoint windows).
+
+    The first message of a shape is read field by field and its layout kept: the byte offsets of
+    every sequence length and double. A later message with the same header and size is read with
+    one numpy gather once every sequence length in it is found equal to the kept one, which fixes
+    where every other field lies. Raises what cdr_to_trajectory raises, and RaggedError.
+    """
+    cdr = _CdrReader(raw)
+    stamp = (cdr.i32(), cdr.u32())
+    frame_id = cdr.string()
+    names = [cdr.string() for _ in range(cdr.count(4))]
+    n = cdr.count(16)
+    key = (len(raw), raw[12:cdr.at])  # frame_id, names and the point count; not the stamp
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    lay = _LAYOUTS.get(key)
+    if lay is None or not np.array_equal(buf[lay.lengths_at].view('<u4').ravel(), lay.lengths):
+        lay = _layout(cdr, n)
+        if len(_LAYOUTS) >= _MAX_LAYOUTS:
+            _LAYOUTS.clear()
+        _LAYOUTS[key] = lay
+    pos, vel, acc = (buf[at].view('<f8').reshape(n, w) for at, w in zip(lay.doubles_at, lay.widths, strict=True))
+    tfs = buf[lay.tfs_at].view('<u4').reshape(n, 2)
+    t = tfs[:, 0].view('<i4') + tfs[:, 1] * 1e-9
+    return TrajectoryArrays(stamp, frame_id, names, t, pos, vel, acc)
+
+
+def _layout(cdr: _CdrReader, n: int) -> _Layout:
+    """Where everything of the n points lies, read field by field from cdr.at (the first point)."""
+    lengths_at: list[int] = []
+    doubles_at: list[list[int]] = [[], [], []]
+    widths: list[int] = [-1, -1, -1]
+    tfs_at: list[int] = []
+    for _ in range(n):
+        for field in range(4):
+            cdr._align(4)
+            lengths_at.append(cdr.at)
+            start = cdr.at + 4
+            values = cdr.doubles()
+            if field < 3:
+                if widths[field] not in (-1, values.size):
+                    raise RaggedError('the points carry different numbers of values')
+                widths[field] = values.size
+                first = cdr.at - 8 * values.size if values.size else start
+                doubles_at[field].extend(range(first, first + 8 * values.size))
+        cdr._align(4)
+        tfs_at.extend(range(cdr.at, cdr.at + 8))
+        cdr.i32()
+        cdr.u32()
+    at = np.asarray(lengths_at, dtype=np.intp)
+    lengths_idx = at[:, None] + np.arange(4)
+    raw = np.frombuffer(cdr.raw, dtype=np.uint8)
+    d0, d1, d2 = (np.asarray(d, dtype=np.intp) for d in doubles_at)
+    return _Layout(lengths_idx, raw[lengths_idx].view('<u4').ravel().copy(), (d0, d1, d2),
+                   (max(widths[0], 0), max(widths[1], 0), max(widths[2], 0)), np.asarray(tfs_at, dtype=np.intp))
+
+
 class _CdrReader:
     """Little-endian CDR (the ROS 2 default), aligned from the end of the 4-byte encapsulation."""
 

@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Duration
-from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -151,12 +150,3 @@ def json_msg(doc: dict[str, Any]) -> String:
 
 def stamp_seconds(stamp: Any) -> float:
     return float(stamp.sec) + float(stamp.nanosec) * 1e-9
-
-
-def joint_state_msg(stamp: Any, names: tuple[str, ...], pos: list[float], vel: list[float]) -> JointState:
-    msg = JointState()
-    msg.header.stamp = stamp
-    msg.name = list(names)
-    msg.position = [float(x) for x in pos]
-    msg.velocity = [float(x) for x in vel]
-    return msg

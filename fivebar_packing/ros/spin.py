@@ -16,6 +16,10 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from ..realtime import freeze_long_lived, release_long_lived
 from .transport import this_host_only
 
+# A node's executor wakes this often with nothing to do: each wake rebuilds the wait set in Python
+# (a lifecycle node has some twenty entities), and a shutdown wakes it anyway (rclpy's guard).
+SPIN_TIMEOUT_S = 1.0
+
 
 def spin(executor: Executor, node: Node) -> None:
     """executor.spin(), except that an error taking one message is logged and spinning goes on.
@@ -25,7 +29,7 @@ def spin(executor: Executor, node: Node) -> None:
     ExternalShutdownException still end the spin.
     """
     while rclpy.ok(context=node.context):
-        spin_once(executor, node)
+        spin_once(executor, node, SPIN_TIMEOUT_S)
 
 
 def spin_once(executor: Executor, node: Node, timeout_sec: float = 0.1) -> None:
@@ -102,27 +106,36 @@ class PolledCallbackGroup(CallbackGroup):
 NEWEST_ONLY = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
-class NewestTaker:
-    """A fast topic (the 500 Hz setpoint stream) taken at `rate_hz` by a timer, newest message
-    only, for a view or a decimated recording. A callback per message costs a Python process
-    about a third of a core at 500 Hz in rclpy's executor; here DDS overwrites the one sample
-    kept (in C++) and Python wakes rate_hz times a second. on_message(data, info) as a raw
-    subscription's callback gets them."""
+class PolledTaker:
+    """A topic taken by a timer at `rate_hz` rather than by an executor callback per message: a
+    callback costs a Python process a wait-set rebuild and a dispatch (about a third of a core for
+    the 500 Hz stream); here DDS queues the messages (in C++) and Python wakes rate_hz times a
+    second. newest_only: only the newest of each wake goes to on_message (a view, a decimated
+    recording; qos NEWEST_ONLY then fits); else every message queued, in order (a recording:
+    give the qos a depth for rate_hz's batches). on_message(data, info) as a raw subscription's
+    callback gets them (raw=False: the message)."""
 
     def __init__(self, node: Node, msg_type: Any, topic: str, rate_hz: float,
-                 on_message: Callable[[Any, dict[str, Any]], None], raw: bool = True):
+                 on_message: Callable[[Any, dict[str, Any]], None], raw: bool = True,
+                 qos: QoSProfile = NEWEST_ONLY, newest_only: bool = True):
         self.node, self.msg_type, self.raw, self.on_message = node, msg_type, raw, on_message
-        self.sub = node.create_subscription(msg_type, topic, lambda *_: None, NEWEST_ONLY,
+        self.newest_only = newest_only
+        self.sub = node.create_subscription(msg_type, topic, lambda *_: None, qos,
                                             callback_group=PolledCallbackGroup(), raw=raw)
-        self.timer = node.create_timer(1.0 / rate_hz, self._take)
+        self.timer = node.create_timer(1.0 / rate_hz, self.take)
 
-    def _take(self) -> None:
+    def take(self) -> None:
+        """What has come since the last take (the timer calls this)."""
         newest = None
         while (taken := self.sub.handle.take_message(self.msg_type, self.raw)) is not None:
-            newest = taken
+            if self.newest_only:
+                newest = taken
+            else:
+                self.on_message(taken[0], taken[1])
         if newest is not None:
             self.on_message(newest[0], newest[1])
 
     def destroy(self) -> None:
         self.node.destroy_timer(self.timer)
         self.node.destroy_subscription(self.sub)
+

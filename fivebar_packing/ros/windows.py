@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import JointTrajectory
 
 from ..drives.setpoints import JointLimits, SetpointError, SetpointWindow, check_window
+from .cdr import RaggedError, trajectory_arrays
 from .messages import seconds, stamp_seconds
 
 
@@ -29,10 +32,26 @@ def msg_to_window(msg: JointTrajectory, joint_names: tuple[str, ...], limits: Jo
 
 
 def raw_to_window(raw: bytes, joint_names: tuple[str, ...], limits: JointLimits) -> SetpointWindow:
-    """msg_to_window of a serialized message; one that rclpy cannot unpack is a SetpointError too
-    (rclpy raises TypeError or RuntimeError for it, which must not end the node)."""
+    """msg_to_window of a serialized message, read with the project's CDR reader (ros/cdr.py):
+    rclpy's conversion to Python objects and back to arrays cost the bridge ~0.6 ms a window.
+    Points of unequal sizes go through rclpy, for msg_to_window's own refusals. Bytes that are no
+    JointTrajectory are a SetpointError too, never an error that ends the node."""
     try:
-        msg = deserialize_message(raw, JointTrajectory)
-    except (TypeError, RuntimeError) as exc:
+        arr = trajectory_arrays(raw)
+    except RaggedError:
+        try:
+            msg = deserialize_message(raw, JointTrajectory)
+        except (TypeError, RuntimeError) as exc:
+            raise SetpointError(f'unreadable message ({len(raw)} bytes): {exc}') from None
+        return msg_to_window(msg, joint_names, limits)
+    except (struct.error, ValueError, UnicodeDecodeError) as exc:
         raise SetpointError(f'unreadable message ({len(raw)} bytes): {exc}') from None
-    return msg_to_window(msg, joint_names, limits)
+    n = len(arr.joint_names)
+    if arr.t.size == 0:
+        raise SetpointError('no points')
+    if arr.pos.shape[1] != n:
+        raise SetpointError(f'every point needs {n} positions')
+    has_va = arr.vel.shape[1] == n and arr.acc.shape[1] == n
+    t = (arr.stamp[0] + arr.stamp[1] * 1e-9) + arr.t
+    return check_window(arr.joint_names, joint_names, t, arr.pos, arr.vel if has_va else None,
+                        arr.acc if has_va else None, limits)

@@ -6,20 +6,23 @@ from builtin_interfaces.msg import Time
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from fivebar_packing.drives.setpoints import JointLimits, SetpointError
 from fivebar_packing.ros.cdr import (
     CdrPoint,
     CdrTrajectory,
+    JointStateCdr,
     SetpointsCdr,
     _trajectory_writer,
     cdr_to_trajectory,
     peek_stamp,
+    trajectory_arrays,
     trajectory_to_cdr,
 )
 from fivebar_packing.ros.messages import MessageError, msg_to_profile, raw_to_profile, setpoints_to_msg
-from fivebar_packing.ros.windows import raw_to_window
+from fivebar_packing.ros.windows import msg_to_window, raw_to_window
 
 NAMES = ('crank_ab', 'crank_fe')
 
@@ -148,3 +151,63 @@ def test_the_setpoint_template_is_setpoints_to_msg_serialized(data, n_points, st
         mine = out[i].tobytes()
         _assert_same_bytes(mine, serialize_message(msg))
         assert deserialize_message(mine, JointTrajectory) == msg
+
+
+# -- the bridge's fast paths: windows read with one gather, joint_states from a template ---------
+@settings(derandomize=True, max_examples=120, deadline=None)
+@given(_trajectories(), st.integers(0, 999_999_999))
+def test_the_gathered_window_is_the_one_rclpy_reads(msg, nanosec):
+    """trajectory_arrays (the layout kept from a first message, then one gather) against rclpy's
+    own deserialisation, on a message and then on one of the same shape with other values (read
+    with the kept layout)."""
+    msg.header.stamp.nanosec = nanosec
+    names = tuple(msg.joint_names)
+    for _ in range(2):
+        raw = serialize_message(msg)
+        try:
+            theirs = msg_to_window_or_error(deserialize_message(raw, JointTrajectory), names)
+        except SetpointError as exc:
+            theirs = str(exc)
+        try:
+            mine = raw_to_window(raw, names, JointLimits())
+        except SetpointError as exc:
+            mine = str(exc)
+        if isinstance(theirs, str) or isinstance(mine, str):
+            assert mine == theirs
+        else:
+            assert np.array_equal(mine.t, theirs.t) and np.array_equal(mine.pos, theirs.pos, equal_nan=True)
+            assert np.array_equal(mine.vel, theirs.vel) and np.array_equal(mine.acc, theirs.acc)
+        for p in msg.points:  # same shape, other values: the kept layout must give the new ones
+            p.positions = [v + 0.25 for v in p.positions]
+
+
+def msg_to_window_or_error(msg, names):
+    return msg_to_window(msg, names, JointLimits())
+
+
+def test_a_message_of_another_shape_is_not_read_with_a_kept_layout():
+    """Same size and header, a sequence length moved from one field to another: read afresh."""
+    def raw(pos_n, vel_n):
+        m = JointTrajectory(joint_names=list(NAMES))
+        m.points = [JointTrajectoryPoint(positions=[0.1] * pos_n, velocities=[0.0] * vel_n, accelerations=[0.0, 0.0])]
+        return serialize_message(m)
+    a, b = raw(2, 2), raw(4, 0)
+    assert len(a) == len(b)
+    assert raw_to_window(a, NAMES, JointLimits()).pos.shape == (1, 2)
+    with pytest.raises(SetpointError, match='every point needs 2 positions'):
+        raw_to_window(b, NAMES, JointLimits())
+    arr = trajectory_arrays(b)
+    assert arr.pos.shape == (1, 4) and arr.vel.shape == (1, 0)
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(st.lists(doubles, min_size=4, max_size=4), st.integers(0, 2**31 * 10**9 - 1),
+       st.sampled_from([('crank_ab', 'crank_fe'), ('a', 'bé')]))
+def test_joint_states_from_the_template_are_what_rclpy_writes(values, stamp_ns, names):
+    mine = JointStateCdr(names).encode(stamp_ns, values[:2], values[2:])
+    msg = deserialize_message(mine, JointState)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp_ns, 1_000_000_000)
+    assert tuple(msg.name) == names and msg.header.frame_id == '' and list(msg.effort) == []
+    assert list(msg.position) == values[:2] and list(msg.velocity) == values[2:]
+    theirs = serialize_message(msg)
+    assert len(theirs) >= len(mine) and deserialize_message(theirs, JointState) == msg

@@ -173,9 +173,13 @@ def _by_ns(arr):
 def test_markers_draw_the_linkage_path_crate_and_carried_package(harness, tmp_path):
     _synthesis(harness, tmp_path, cycle_s=6.0)
     mechs = _latest(harness, '/fivebar/mechanism', String)
-    harness.add(TrajectoryNode(context=harness.context, parameter_overrides=[
-        Parameter('motor_rate_hz', value=100), Parameter('markers_rate_hz', value=20)]))
-    markers = _latest(harness, '/fivebar/markers', MarkerArray, qos=10)
+    traj = TrajectoryNode(context=harness.context, parameter_overrides=[
+        Parameter('motor_rate_hz', value=100), Parameter('markers_rate_hz', value=20)])
+    harness.add(traj)
+    assert traj._markers_timer is None  # no view open: no markers work
+    view = harness.probe('markers_view')
+    markers: list[MarkerArray] = []
+    sub = view.create_subscription(MarkerArray, '/fivebar/markers', markers.append, 10)
     events = _latest(harness, '/fivebar/cycle_event', String, qos=10)
     wait_for(lambda: markers, 120.0, 'markers')
     doc = json.loads(wait_for(lambda: mechs and mechs[-1], 60.0, 'mechanism').data)
@@ -207,3 +211,5 @@ def test_markers_draw_the_linkage_path_crate_and_carried_package(harness, tmp_pa
     assert len(static_at) >= 2 and curve, static_at
     assert any(carried) and not all(carried)  # in the cup between the pick and the place only
     wait_for(lambda: _by_ns(markers[-1])[('packed', 0)].action == Marker.ADD, 60.0, 'the first package in the crate')
+    view.destroy_subscription(sub)  # the view closes: the markers stop (checked at 5 Hz)
+    wait_for(lambda: traj._markers_timer is None, 30.0, 'no markers timer once nobody subscribes')
