@@ -116,11 +116,16 @@ def check_window(names: list[str], expected: tuple[str, ...], t: np.ndarray, pos
         raise SetpointError('no points')
     if vel is None or acc is None:
         raise SetpointError('every point needs positions, velocities and accelerations')
-    pos, vel, acc = pos[:, order], vel[:, order], acc[:, order]
+    return checked_window(t, pos[:, order], vel[:, order], acc[:, order], limits, expected)
+
+
+def checked_window(t: np.ndarray, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, limits: JointLimits,
+                   names: tuple[str, ...]) -> SetpointWindow:
+    """The window of fields already in the order of `names`, or SetpointError naming what is unsafe."""
     # The checks are the motor core's (native): the core applies the same ones to every window
     # it is handed, so a window this passes is one the bus would take.
     why = _motor_core.check_window(t, pos, vel, acc, tuple(limits.position_min), tuple(limits.position_max),
-                                   limits.max_velocity, limits.max_acceleration, list(expected))
+                                   limits.max_velocity, limits.max_acceleration, list(names))
     if why:
         raise SetpointError(why)
     return SetpointWindow(t=t, pos=pos, vel=vel, acc=acc)

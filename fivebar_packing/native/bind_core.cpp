@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "bind_common.hpp"
+#include "cdr.hpp"
 #include "core.hpp"
 
 namespace py = pybind11;
@@ -346,6 +347,24 @@ void bind_core(py::module_& m) {
         }, py::arg("t"), py::arg("pos"), py::arg("vel"), py::arg("acc"), py::arg("position_min"),
         py::arg("position_max"), py::arg("max_velocity"), py::arg("max_acceleration"), py::arg("names"),
         "'' when the window is safe, else the reason");
+  m.def("window_from_cdr", [](const py::bytes& raw, const std::vector<std::string>& names) -> std::optional<py::tuple> {
+          if (names.size() != N_AXES) throw py::value_error("names needs 2 joint names");
+          const char* n[N_AXES] = {names[0].c_str(), names[1].c_str()};
+          char* data = nullptr;
+          py::ssize_t len = 0;
+          if (PyBytes_AsStringAndSize(raw.ptr(), &data, &len) != 0) throw py::error_already_set();
+          CdrWindow w;
+          if (!window_from_cdr(reinterpret_cast<const uint8_t*>(data), static_cast<size_t>(len), n, w))
+            return std::nullopt;
+          const py::ssize_t rows = w.n;
+          auto table = [rows](const std::vector<double>& v) {
+            return py::array_t<double>({rows, static_cast<py::ssize_t>(N_AXES)}, v.data());
+          };
+          return py::make_tuple(py::array_t<double>(rows, w.t.data()), table(w.pos), table(w.vel), table(w.acc));
+        }, py::arg("raw"), py::arg("names"),
+        "(t, pos, vel, acc) of a serialized JointTrajectory of exactly these two joints (either order), every "
+        "point with 2 positions, velocities and accelerations: pos/vel/acc (n, 2) in the order of names, t "
+        "header.stamp + time_from_start in s. None for anything else (the Python reader names what is wrong)");
   m.def("sample_window", [](const py::object& t, const py::object& pos, const py::object& vel,
                             double at) -> std::optional<py::tuple> {
           const WindowArrays w = window_arrays(t, pos, vel, vel);

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
 from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import JointTrajectory
 
-from ..drives.setpoints import JointLimits, SetpointError, SetpointWindow, check_window
-from .cdr import RaggedError, trajectory_arrays
+from ..drives.native import mc as _motor_core
+from ..drives.setpoints import JointLimits, SetpointError, SetpointWindow, check_window, checked_window
 from .messages import seconds, stamp_seconds
 
 
@@ -32,26 +30,18 @@ def msg_to_window(msg: JointTrajectory, joint_names: tuple[str, ...], limits: Jo
 
 
 def raw_to_window(raw: bytes, joint_names: tuple[str, ...], limits: JointLimits) -> SetpointWindow:
-    """msg_to_window of a serialized message, read with the project's CDR reader (ros/cdr.py):
-    rclpy's conversion to Python objects and back to arrays cost the bridge ~0.6 ms a window.
-    Points of unequal sizes go through rclpy, for msg_to_window's own refusals. Bytes that are no
-    JointTrajectory are a SetpointError too, never an error that ends the node."""
+    """msg_to_window of a serialized message. A well-formed window of the two joints, the
+    stream's every message, is read by the motor core's CDR reader (native: some 20 us here,
+    where rclpy's conversion to Python objects and back to arrays took 0.6 ms); anything else by
+    rclpy and msg_to_window, which name what is wrong. Bytes that are no JointTrajectory are a
+    SetpointError too (rclpy raises TypeError or RuntimeError for them), never an error that
+    ends the node."""
+    if len(joint_names) == 2:
+        fields = _motor_core.window_from_cdr(raw, list(joint_names))
+        if fields is not None:
+            return checked_window(*fields, limits, joint_names)
     try:
-        arr = trajectory_arrays(raw)
-    except RaggedError:
-        try:
-            msg = deserialize_message(raw, JointTrajectory)
-        except (TypeError, RuntimeError) as exc:
-            raise SetpointError(f'unreadable message ({len(raw)} bytes): {exc}') from None
-        return msg_to_window(msg, joint_names, limits)
-    except (struct.error, ValueError, UnicodeDecodeError) as exc:
+        msg = deserialize_message(raw, JointTrajectory)
+    except (TypeError, RuntimeError) as exc:
         raise SetpointError(f'unreadable message ({len(raw)} bytes): {exc}') from None
-    n = len(arr.joint_names)
-    if arr.t.size == 0:
-        raise SetpointError('no points')
-    if arr.pos.shape[1] != n:
-        raise SetpointError(f'every point needs {n} positions')
-    has_va = arr.vel.shape[1] == n and arr.acc.shape[1] == n
-    t = (arr.stamp[0] + arr.stamp[1] * 1e-9) + arr.t
-    return check_window(arr.joint_names, joint_names, t, arr.pos, arr.vel if has_va else None,
-                        arr.acc if has_va else None, limits)
+    return msg_to_window(msg, joint_names, limits)

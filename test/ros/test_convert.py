@@ -9,6 +9,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from fivebar_packing.drives.native import mc
 from fivebar_packing.drives.setpoints import JointLimits, SetpointError
 from fivebar_packing.ros.cdr import (
     CdrPoint,
@@ -18,11 +19,10 @@ from fivebar_packing.ros.cdr import (
     _trajectory_writer,
     cdr_to_trajectory,
     peek_stamp,
-    trajectory_arrays,
     trajectory_to_cdr,
 )
 from fivebar_packing.ros.messages import MessageError, msg_to_profile, raw_to_profile, setpoints_to_msg
-from fivebar_packing.ros.windows import msg_to_window, raw_to_window
+from fivebar_packing.ros.windows import raw_to_window
 
 NAMES = ('crank_ab', 'crank_fe')
 
@@ -153,51 +153,41 @@ def test_the_setpoint_template_is_setpoints_to_msg_serialized(data, n_points, st
         assert deserialize_message(mine, JointTrajectory) == msg
 
 
-# -- the bridge's fast paths: windows read with one gather, joint_states from a template ---------
-@settings(derandomize=True, max_examples=120, deadline=None)
-@given(_trajectories(), st.integers(0, 999_999_999))
-def test_the_gathered_window_is_the_one_rclpy_reads(msg, nanosec):
-    """trajectory_arrays (the layout kept from a first message, then one gather) against rclpy's
-    own deserialisation, on a message and then on one of the same shape with other values (read
-    with the kept layout)."""
+# -- the bridge's fast paths: windows read natively, joint_states from a template ---------------
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(_trajectories(), st.integers(0, 999_999_999), st.booleans())
+def test_the_native_window_reader_reads_what_rclpy_reads(msg, nanosec, swap):
+    """The motor core's CDR reader (window_from_cdr) against rclpy's serialisation: the same
+    doubles, in the order of the names asked for, for every message of the two joints whose every
+    point carries two positions, velocities and accelerations; None for every other (the Python
+    path then names what is wrong)."""
     msg.header.stamp.nanosec = nanosec
     names = tuple(msg.joint_names)
-    for _ in range(2):
-        raw = serialize_message(msg)
-        try:
-            theirs = msg_to_window_or_error(deserialize_message(raw, JointTrajectory), names)
-        except SetpointError as exc:
-            theirs = str(exc)
-        try:
-            mine = raw_to_window(raw, names, JointLimits())
-        except SetpointError as exc:
-            mine = str(exc)
-        if isinstance(theirs, str) or isinstance(mine, str):
-            assert mine == theirs
-        else:
-            assert np.array_equal(mine.t, theirs.t) and np.array_equal(mine.pos, theirs.pos, equal_nan=True)
-            assert np.array_equal(mine.vel, theirs.vel) and np.array_equal(mine.acc, theirs.acc)
-        for p in msg.points:  # same shape, other values: the kept layout must give the new ones
-            p.positions = [v + 0.25 for v in p.positions]
+    want = (names[::-1] if swap else names) if len(names) == 2 else NAMES
+    fields = mc.window_from_cdr(serialize_message(msg), list(want))
+    well_formed = len(names) == 2 and set(names) == set(want) and len(msg.points) > 0 and all(
+        len(p.positions) == len(p.velocities) == len(p.accelerations) == 2 for p in msg.points)
+    assert (fields is not None) == well_formed
+    if fields is None:
+        return
+    t, pos, vel, acc = fields
+    expect_t = (msg.header.stamp.sec + nanosec * 1e-9) + np.array(
+        [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points])
+    order = [names.index(n) for n in want]
+    assert np.array_equal(t, expect_t)
+    for got, field in ((pos, 'positions'), (vel, 'velocities'), (acc, 'accelerations')):
+        assert np.array_equal(got, np.array([list(getattr(p, field)) for p in msg.points])[:, order], equal_nan=True)
 
 
-def msg_to_window_or_error(msg, names):
-    return msg_to_window(msg, names, JointLimits())
-
-
-def test_a_message_of_another_shape_is_not_read_with_a_kept_layout():
-    """Same size and header, a sequence length moved from one field to another: read afresh."""
-    def raw(pos_n, vel_n):
-        m = JointTrajectory(joint_names=list(NAMES))
-        m.points = [JointTrajectoryPoint(positions=[0.1] * pos_n, velocities=[0.0] * vel_n, accelerations=[0.0, 0.0])]
-        return serialize_message(m)
-    a, b = raw(2, 2), raw(4, 0)
-    assert len(a) == len(b)
-    assert raw_to_window(a, NAMES, JointLimits()).pos.shape == (1, 2)
-    with pytest.raises(SetpointError, match='every point needs 2 positions'):
-        raw_to_window(b, NAMES, JointLimits())
-    arr = trajectory_arrays(b)
-    assert arr.pos.shape == (1, 4) and arr.vel.shape == (1, 0)
+def test_truncated_or_foreign_bytes_are_left_to_the_python_reader():
+    raw = _raw()
+    assert mc.window_from_cdr(raw, list(NAMES)) is not None
+    end = len(trajectory_to_cdr(cdr_to_trajectory(raw)))  # rclpy's buffer may run on past the message
+    for cut in range(end):  # every prefix: never a crash, never a window
+        assert mc.window_from_cdr(raw[:cut], list(NAMES)) is None
+    assert mc.window_from_cdr(raw, ['crank_ab', 'other']) is None
+    assert mc.window_from_cdr(_raw(names=('crank_ab', 'crank_ab')), list(NAMES)) is None
+    assert mc.window_from_cdr(b'\x01\x00' + raw[2:], list(NAMES)) is None  # big-endian: not read here
 
 
 @settings(derandomize=True, max_examples=60, deadline=None)
