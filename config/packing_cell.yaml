@@ -16,7 +16,8 @@
     max_velocity: 6.0        # servo limits, both cranks
     max_acceleration: 40.0
     max_jerk: 5000.0
-    state_dir: "/tmp/fivebar_packing"   # last good result (state.json), written atomically
+    # state_dir (the last good result, state.json): packing_cell gives each cell its own,
+    # /tmp/fivebar_packing/<namespace>-domain<ROS_DOMAIN_ID>/state; set it here to choose another
 /**/trajectory_node:
   ros__parameters:
     motor_rate_hz: 500       # setpoint rate (50..1000), read-only after start
@@ -67,7 +68,8 @@
     heartbeat_timeout_s: 0.35 # a heartbeat older than this: fault
     feedback_timeout_s: 0.05  # no TPDO for this long: fault
     rearm_tolerance: 0.02     # rad: after ready/recover, follow only a stream starting this close
-    can_log_file: "/tmp/fivebar_packing/can.log"  # every frame (.log candump | .asc | .blf); "" = off
+    # can_log_file (every frame; .log candump | .asc | .blf; "" = off): packing_cell writes can.log in
+    # the cell's log folder (--log-dir, by default /tmp/fivebar_packing/<namespace>-domain<D>/logs)
     eds_file: ""              # "" = config/hybrid_servo.eds
     joint_states_rate_hz: 125  # a margin over 100 Hz
     sim_lag_s: 0.004          # simulated drives' first-order following lag

@@ -1,7 +1,7 @@
 """packing_cell: the whole packing cell with one command, in simulation by default.
 
-    packing_cell [--cycles N] [--params-file FILE] [--log-dir DIR] [--http HOST:PORT|off] [--plain]
-                 [--record FILE.mcap] [--fault-dir DIR] [--record-args 'OPTIONS'] [--ros-args ...]
+    packing_cell [--cycles N] [--namespace NAME] [--params-file FILE] [--log-dir DIR] [--http HOST:PORT|off]
+                 [--plain] [--record FILE.mcap] [--fault-dir DIR] [--record-args 'OPTIONS'] [--ros-args ...]
 
 It starts synthesis_node, trajectory_node and can_bridge_node (with the simulated drives), each
 with the one parameters file (`config/packing_cell.yaml`) and the given --ros-args, and shows the
@@ -9,6 +9,16 @@ live status of the cell. The nodes run as child processes of this one: in one pr
 motor-rate paths would share one GIL with every executor callback, so each node gets its own
 process (the CAN bridge's cycle is a native thread inside its node that never takes the GIL),
 and packing_cell starts, watches and stops them (docs/architecture.md).
+
+synthesis_node comes first, alone: trajectory_node and can_bridge_node start once its start-up
+crank profile (latched) has arrived. Their motor-rate threads would otherwise compete with its
+start-up work, and with several cells on one machine it never finished (issue 20).
+
+`--namespace NAME` runs the cell under /NAME (default /fivebar, or `-r __ns:=` in --ros-args);
+the page and the recorder watch that one. Each cell keeps its logs (the nodes', the CAN log) and
+its state (synthesis_node's state_dir) in a folder of its own by default,
+/tmp/fivebar_packing/<namespace>-domain<ROS_DOMAIN_ID>/{logs,state}; --log-dir, and state_dir or
+can_log_file in the parameters file or in --ros-args, still say otherwise.
 
 `--cycles N` ends it after N double cycles, that is 2N packages placed in this run, however many
 stops and recoveries came between (each restart goes back to P); 0 runs until Ctrl-C. A full crate in
@@ -31,7 +41,6 @@ before it stops the node.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import shlex
 import signal
@@ -52,22 +61,31 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
-from ..config import shipped_config
+from ..config import cell_dir, domain_id, shipped_config
+from ..ros.names import cell_namespace
 from ..ros.spin import spin_once
 from ..ros.transport import this_host_only
 from ..web.access import parse_http
 from .monitor import CellMonitor, StatusView
 
 NODES = ('synthesis_node', 'trajectory_node', 'can_bridge_node')
+FIRST = ('synthesis_node', 'recorder')  # started at once; the recorder so that it has the profile too
+MOTION = ('trajectory_node', 'can_bridge_node')  # started once the crank profile is there
 STOP_ORDER = ('trajectory_node', 'can_bridge_node', 'synthesis_node', 'recorder')
 
+# Run in a child before it execs the node: SIGINT when packing_cell dies (Linux prctl
+# PR_SET_PDEATHSIG, kept across execve), unless it died already. A few lines in the child's own
+# interpreter rather than a preexec_fn: MOTION start after rclpy's threads run here, and
+# Python's documentation calls preexec_fn unsafe in a threaded parent (a deadlock before exec).
+_PDEATHSIG = ("import ctypes, os, signal, sys\n"
+              "try:\n    ctypes.CDLL(None).prctl(1, signal.SIGINT)\nexcept (OSError, AttributeError):\n    pass\n"
+              "if os.getppid() != int(sys.argv[1]):\n    sys.exit('packing_cell ended before this process started')\n"
+              "os.execv(sys.argv[2], sys.argv[2:])\n")
 
-def _interrupt_when_parent_dies() -> None:
-    """In the child before exec: SIGINT when the parent dies (Linux prctl PR_SET_PDEATHSIG)."""
-    try:
-        ctypes.CDLL(None).prctl(1, signal.SIGINT)
-    except (OSError, AttributeError):
-        pass
+
+def _interrupted_when_parent_dies(cmd: list[str]) -> list[str]:
+    """cmd, started through _PDEATHSIG (-S: the few lines need no site-packages)."""
+    return [sys.executable, '-S', '-c', _PDEATHSIG, str(os.getpid()), *cmd]
 
 
 # Ctrl-C (SIGINT) and SIGTERM (systemd, timeout) set this; the main loop stops the cell in order.
@@ -81,16 +99,35 @@ def _request_stop(signum: int, frame: Any) -> None:
     _STOP.set()
 
 
+def _given(params_file: Path, ros_args: list[str], node: str, name: str) -> Any:
+    """A parameter's value as the user gave it: the last `-p name:=` of --ros-args (a string), else
+    the parameters file's `/**/<node>` entry; None when neither sets it. Raises OSError,
+    yaml.YAMLError or AttributeError for a file that cannot be read."""
+    for i in range(len(ros_args) - 2, -1, -1):
+        if ros_args[i] in ('-p', '--param') and ros_args[i + 1].startswith(f'{name}:='):
+            return ros_args[i + 1].split(':=', 1)[1].strip()
+    doc = yaml.safe_load(params_file.read_text()) or {}
+    return doc.get(f'/**/{node}', {}).get('ros__parameters', {}).get(name)
+
+
 def _simulated(params_file: Path, ros_args: list[str]) -> bool:
     """Whether the CAN bridge runs the simulated drives (its `simulate` parameter)."""
-    for i, a in enumerate(ros_args):
-        if a == '-p' and i + 1 < len(ros_args) and ros_args[i + 1].startswith('simulate:='):
-            return ros_args[i + 1].split(':=', 1)[1].strip().lower() == 'true'
     try:
-        doc = yaml.safe_load(params_file.read_text()) or {}
-        return bool(doc.get('/**/can_bridge_node', {}).get('ros__parameters', {}).get('simulate', True))
+        value = _given(params_file, ros_args, 'can_bridge_node', 'simulate')
     except (OSError, yaml.YAMLError, AttributeError):
         return False
+    if isinstance(value, str):
+        return value.lower() == 'true'
+    return True if value is None else bool(value)
+
+
+def _state_dir(params_file: Path, ros_args: list[str], default: Path) -> str:
+    """synthesis_node's state_dir as this run gives it (for the start-up line)."""
+    try:
+        value = _given(params_file, ros_args, 'synthesis_node', 'state_dir')
+    except (OSError, yaml.YAMLError, AttributeError):
+        value = None
+    return str(value) if value else str(default)
 
 
 def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -100,38 +137,55 @@ def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
     return argv, []
 
 
-def _namespace(ros_args: list[str]) -> str:
+def _namespace(ros_args: list[str]) -> str | None:
+    """The namespace a `-r __ns:=` of --ros-args gives, None without one."""
     for i, a in enumerate(ros_args):
         if a in ('-r', '--remap') and i + 1 < len(ros_args) and ros_args[i + 1].startswith('__ns:='):
             return ros_args[i + 1].split(':=', 1)[1]
-    return '/fivebar'
+    return None
+
+
+def cell_namespace_arg(given: str | None, ros_args: list[str]) -> str:
+    """The cell's namespace from --namespace or `-r __ns:=` (the same when both), /fivebar by
+    default; ValueError naming the bad one."""
+    remapped = _namespace(ros_args)
+    ns = cell_namespace(given) if given is not None else None
+    by_remap = cell_namespace(remapped) if remapped is not None else None
+    if ns is not None and by_remap is not None and ns != by_remap:
+        raise ValueError(f'--namespace {ns} and --ros-args -r __ns:={remapped} name two cells; give one of them')
+    return ns or by_remap or '/fivebar'
 
 
 class Cell:
     """The child processes and the operator's view of them."""
 
-    def __init__(self, params_file: Path, ros_args: list[str], log_dir: Path, recorder: list[str] | None = None):
+    def __init__(self, params_file: Path, ros_args: list[str], log_dir: Path, recorder: list[str] | None = None,
+                 defaults: list[str] | None = None):
         self.params_file, self.ros_args, self.log_dir = params_file, ros_args, log_dir
         self.recorder = recorder  # fivebar-record's arguments, None: no recorder
+        self.defaults = defaults or []  # ROS arguments before the parameters file: the file and the user's win
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: list[Any] = []
 
-    def start(self) -> None:
+    def start(self, names: tuple[str, ...]) -> None:
+        """Start these of NODES and 'recorder' (the recorder only with recorder arguments)."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        for name in (*NODES, 'recorder') if self.recorder is not None else NODES:
+        for name in names:
+            if name == 'recorder' and self.recorder is None:
+                continue
             log = open(self.log_dir / f'{name}.log', 'ab')
             self._logs.append(log)
-            # The file first: what the user gives after --ros-args (-p ...) overrides it.
-            cmd = [sys.executable, '-m', f'fivebar_packing.nodes.{name}', '--ros-args', '--params-file',
-                   str(self.params_file), *self.ros_args[1:]]
+            # The defaults, then the file: what the user gives after --ros-args (-p ...) overrides both.
+            cmd = [sys.executable, '-m', f'fivebar_packing.nodes.{name}', '--ros-args', *self.defaults,
+                   '--params-file', str(self.params_file), *self.ros_args[1:]]
             if name == 'can_bridge_node':  # last, over the user's: this process drives its lifecycle
                 cmd += ['-p', 'autostart:=false']
             if name == 'recorder':
                 cmd = [sys.executable, '-m', 'fivebar_packing.cli.record', *(self.recorder or [])]
             # Own sessions: Ctrl-C reaches only packing_cell, which then stops them in order. And
             # should packing_cell die without that (SIGKILL), the kernel sends them SIGINT.
-            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                                                preexec_fn=_interrupt_when_parent_dies)
+            self.procs[name] = subprocess.Popen(_interrupted_when_parent_dies(cmd), stdout=log,
+                                                stderr=subprocess.STDOUT, start_new_session=True)
 
     def last_line(self, name: str) -> str:
         """The last non-empty line of a node's log (why it exited, as a rule)."""
@@ -177,8 +231,8 @@ class Page:
         self._log = open(self.log_path, 'ab')
         self._at = self._log.tell()  # what this run writes comes after
         cmd = [sys.executable, '-m', 'fivebar_packing.cli.web', '--namespace', ns, *(['--http', http] if http else [])]
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
-                                     preexec_fn=_interrupt_when_parent_dies)
+        self.proc = subprocess.Popen(_interrupted_when_parent_dies(cmd), stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
         self.url = ''
         self._told_exit = False
 
@@ -299,11 +353,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog='packing_cell', description=__doc__.split('\n\n')[0],
                                  epilog='Arguments from --ros-args on go to every node.')
     ap.add_argument('--cycles', type=int, default=0, help='stop after N double cycles (2N packages); 0: run on')
+    ap.add_argument('--namespace', default=None, metavar='NAME',
+                    help='the cell\'s namespace (default /fivebar, or the -r __ns:= of --ros-args)')
     ap.add_argument('--params-file', type=Path, default=None, help='default: the shipped config/packing_cell.yaml')
-    ap.add_argument('--log-dir', type=Path, default=Path('/tmp/fivebar_packing/logs'), help='the nodes\' logs')
+    ap.add_argument('--log-dir', type=Path, default=None,
+                    help='the nodes\' logs (default: the cell\'s own, /tmp/fivebar_packing/<namespace>-domain<D>/logs)')
     ap.add_argument('--crate-swap-s', type=float, default=2.0, help='simulated crate change when full, s')
     ap.add_argument('--plain', action='store_true', help='plain status lines even on a terminal')
-    ap.add_argument('--start-timeout-s', type=float, default=60.0, help='give up if the cell is not cycling by then')
+    ap.add_argument('--start-timeout-s', type=float, default=60.0,
+                    help='give up if no crank profile came by then, or if the cell is not cycling that long after')
     ap.add_argument('--http', default=None, metavar='HOST:PORT|off',
                     help='the operator page (fivebar-web): default 127.0.0.1:8080 or the next free port; off: none')
     ap.add_argument('--record', type=Path, metavar='FILE.mcap', help='record the cell with fivebar-record')
@@ -316,7 +374,15 @@ def main(argv: list[str] | None = None) -> int:
     params_file = args.params_file or shipped_config('packing_cell.yaml')
     if not params_file.is_file():
         ap.error(f'no such parameters file: {params_file}')
-    ns = _namespace(ros_args)
+    try:
+        ns = cell_namespace_arg(args.namespace, ros_args)
+        place = cell_dir(ns, domain_id())
+    except ValueError as exc:
+        ap.error(str(exc))
+    log_dir = args.log_dir or place / 'logs'
+    # Before the parameters file, which (like the user's -p) may set them otherwise.
+    defaults = ['-r', f'__ns:={ns}', '-p', f'state_dir:={place / "state"}',
+                '-p', f'can_log_file:={log_dir / "can.log"}']
     recorder = _recorder_args(args, ns, ap)
     if args.http not in (None, 'off'):
         try:
@@ -327,9 +393,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
     this_host_only()  # the nodes inherit it
-    cell = Cell(params_file, ros_args, args.log_dir, recorder)
-    cell.start()  # before rclpy starts threads here: preexec_fn runs between fork and exec
-    page = Page(args.http, ns, args.log_dir) if args.http != 'off' else None
+    cell = Cell(params_file, ros_args, log_dir, recorder, defaults)
+    cell.start(FIRST)
+    page = Page(args.http, ns, log_dir) if args.http != 'off' else None
     ctx = Context()
     # Its own node takes no user arguments (the nodes do); the namespace is passed explicitly.
     rclpy.init(args=['packing_cell'], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
@@ -346,8 +412,10 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_node(node)
     interrupted = False
     code = 0
-    print(f'packing_cell: nodes started (logs in {args.log_dir}), parameters {params_file}', flush=True)
+    print(f'packing_cell: cell {ns}: synthesis_node started (logs in {log_dir}, state in '
+          f'{_state_dir(params_file, ros_args, place / "state")}), parameters {params_file}', flush=True)
     t_start = time.monotonic()
+    motion = False  # trajectory_node and can_bridge_node started
     full_since: float | None = None
     recorder_code: int | None = None
     try:
@@ -362,11 +430,23 @@ def main(argv: list[str] | None = None) -> int:
                 dead = cell.exited()
                 if dead:
                     print(f'packing_cell: {", ".join(f"{n} exited with code {c}" for n, c in dead.items())}; '
-                          f'see {args.log_dir}', file=sys.stderr)
+                          f'see {log_dir}', file=sys.stderr)
                     for name in dead:
                         print(f'  {name}: {cell.last_line(name)}', file=sys.stderr)
                     code = 1
                     break
+                if not motion:
+                    if monitor.heard('crank_profile'):
+                        cell.start(MOTION)
+                        motion = True
+                        print(f'packing_cell: crank profile received after {time.monotonic() - t_start:.1f} s; '
+                              f'trajectory_node and can_bridge_node started', flush=True)
+                        t_start = time.monotonic()  # the cycling deadline counts from here
+                    elif time.monotonic() - t_start > args.start_timeout_s:
+                        print(f'packing_cell: no crank profile from synthesis_node after {args.start_timeout_s} s; '
+                              f'see {log_dir}', file=sys.stderr)
+                        code = 1
+                        break
                 if recorder_code is None and (recorder_code := cell.recorder_exited()) is not None:
                     print(f'packing_cell: the recorder exited with code {recorder_code}, the cell goes on: '
                           f'{cell.last_line("recorder")}', file=sys.stderr, flush=True)
@@ -392,10 +472,10 @@ def main(argv: list[str] | None = None) -> int:
                     if time.monotonic() - full_since >= args.crate_swap_s and resume_client.service_is_ready():
                         resume_client.call_async(Trigger.Request())
                         full_since = None
-                if snap['placed_run'] == 0 and snap['state'] in ('?', 'idle') and \
+                if motion and snap['placed_run'] == 0 and snap['state'] in ('?', 'idle') and \
                         time.monotonic() - t_start > args.start_timeout_s:
                     print(f'packing_cell: the cell is not cycling after {args.start_timeout_s} s; '
-                          f'see {args.log_dir}', file=sys.stderr)
+                          f'see {log_dir}', file=sys.stderr)
                     code = 1
                     break
     except KeyboardInterrupt:  # a SIGINT before the handler above was in place

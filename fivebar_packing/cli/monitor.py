@@ -33,6 +33,7 @@ from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
+from ..ros.names import cell_namespace
 from ..ros.transport import this_host_only
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
@@ -166,6 +167,12 @@ class CellMonitor:
             elif part.endswith(' drive'):
                 self.drives[part[:-len(' drive')]] = values
 
+    def heard(self, rel: str) -> bool:
+        """Whether a message of this topic (relative name, one of EXPECTED) has come."""
+        topic = rel if rel.startswith('/') else f'{self.namespace}/{rel}'
+        with self._lock:
+            return bool(self.seen[topic].arrivals)
+
     def snapshot(self) -> dict[str, Any]:
         """The status as plain values (what the views render)."""
         now = time.monotonic()
@@ -274,6 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.duration < 0:
         ap.error('--duration must be >= 0')
+    try:
+        args.namespace = cell_namespace(args.namespace)
+    except ValueError as exc:
+        ap.error(str(exc))
     this_host_only()
     ctx = Context()
     rclpy.init(context=ctx)

@@ -47,6 +47,7 @@ from ..record.conventions import QosOffer, TopicSpec, topic_spec
 from ..record.recording import BRIDGE_STATE, SETPOINTS, TOPICS, Recording, full_name
 from ..record.ring import FaultRing
 from ..record.writer import COMPRESSION, Message, RecordingExistsError, RecordingFullError, RotatingWriter, repair
+from ..ros.names import cell_namespace
 from ..ros.spin import PolledTaker, spin_once
 from ..ros.transport import this_host_only
 
@@ -260,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.output is None and args.fault_dir is None:
         ap.error('give an output file, --fault-dir, or both')
+    try:
+        args.namespace = cell_namespace(args.namespace)
+    except ValueError as exc:
+        ap.error(str(exc))
     for opt in ('fault_before_s', 'fault_after_s', 'split_size', 'split_duration', 'duration'):
         if getattr(args, opt) < 0:
             ap.error(f'--{opt.replace("_", "-")} must be 0 or more')

@@ -39,6 +39,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..ros.cdr import cdr_to_trajectory, peek_stamp
 from ..ros.messages import MessageError, msg_to_profile, stamp_seconds
+from ..ros.names import cell_namespace
 from ..ros.spin import PolledTaker, spin_once
 from ..ros.transport import this_host_only
 from ..web.access import Access, TokenError, load_token, parse_http
@@ -228,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 10.0 <= args.rate_hz <= 20.0:
         ap.error(f'--rate-hz {args.rate_hz}: must be 10..20')
     try:
+        args.namespace = cell_namespace(args.namespace)
         host, port = parse_http(args.http) if args.http else (DEFAULT_HOST, DEFAULT_PORT)
         token = load_token()
     except (ValueError, TokenError) as exc:
