@@ -99,15 +99,18 @@ def _request_stop(signum: int, frame: Any) -> None:
     _STOP.set()
 
 
-def _given(params_file: Path, ros_args: list[str], node: str, name: str) -> Any:
+def _given(params_file: Path, ros_args: list[str], node: str, name: str, ns: str = '/fivebar') -> Any:
     """A parameter's value as the user gave it: the last `-p name:=` of --ros-args (a string), else
-    the parameters file's `/**/<node>` entry; None when neither sets it. Raises OSError,
-    yaml.YAMLError or AttributeError for a file that cannot be read."""
+    the parameters file's entry for the node (`/**/<node>`, `<node>`, `<ns>/<node>` or `/**`);
+    None when neither sets it. Raises OSError, yaml.YAMLError or AttributeError for a file that
+    cannot be read."""
     for i in range(len(ros_args) - 2, -1, -1):
         if ros_args[i] in ('-p', '--param') and ros_args[i + 1].startswith(f'{name}:='):
             return ros_args[i + 1].split(':=', 1)[1].strip()
     doc = yaml.safe_load(params_file.read_text()) or {}
-    return doc.get(f'/**/{node}', {}).get('ros__parameters', {}).get(name)
+    keys = (f'/**/{node}', node, f'{ns}/{node}', f'{ns.lstrip("/")}/{node}', '/**')
+    values = [doc[k].get('ros__parameters', {}).get(name) for k in keys if isinstance(doc.get(k), dict)]
+    return next((v for v in values if v is not None), None)
 
 
 def _simulated(params_file: Path, ros_args: list[str]) -> bool:
@@ -121,13 +124,37 @@ def _simulated(params_file: Path, ros_args: list[str]) -> bool:
     return True if value is None else bool(value)
 
 
-def _state_dir(params_file: Path, ros_args: list[str], default: Path) -> str:
-    """synthesis_node's state_dir as this run gives it (for the start-up line)."""
+# The parameters that make the nodes' files this cell's own: (node, parameter, file in the cell's
+# folder) with 'logs' standing for the log folder.
+OWN_FILES = (('synthesis_node', 'state_dir', 'state'), ('can_bridge_node', 'can_log_file', 'logs/can.log'))
+
+
+def cell_defaults(ns: str, place: Path, log_dir: Path, params_file: Path, ros_args: list[str]) -> list[str]:
+    """The nodes' ROS arguments that make them this cell's: its namespace, and state_dir and the
+    CAN log in its own folder where neither the parameters file nor the user's -p set them.
+
+    Only where unset: rcl applies its overrides by the first appearance of each node pattern, not
+    by argument order, so a `-p` given before the file would still beat the file's `/**/<node>`.
+    """
+    out = ['-r', f'__ns:={ns}']
+    for node, name, rel in OWN_FILES:
+        try:
+            given = _given(params_file, ros_args, node, name, ns)
+        except (OSError, yaml.YAMLError, AttributeError):
+            given = None  # the node says what is wrong with the file
+        if given is None:
+            where = log_dir / rel.split('/', 1)[1] if rel.startswith('logs/') else place / rel
+            out += ['-p', f'{name}:={where}']
+    return out
+
+
+def _given_or(params_file: Path, ros_args: list[str], ns: str, node: str, name: str, default: Path) -> str:
+    """A parameter as this run gives it, for the start-up line."""
     try:
-        value = _given(params_file, ros_args, 'synthesis_node', 'state_dir')
+        value = _given(params_file, ros_args, node, name, ns)
     except (OSError, yaml.YAMLError, AttributeError):
         value = None
-    return str(value) if value else str(default)
+    return str(default) if value is None else str(value) or 'off'
 
 
 def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -163,7 +190,7 @@ class Cell:
                  defaults: list[str] | None = None):
         self.params_file, self.ros_args, self.log_dir = params_file, ros_args, log_dir
         self.recorder = recorder  # fivebar-record's arguments, None: no recorder
-        self.defaults = defaults or []  # ROS arguments before the parameters file: the file and the user's win
+        self.defaults = defaults or []  # ROS arguments after the user's (cell_defaults)
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: list[Any] = []
 
@@ -175,17 +202,21 @@ class Cell:
                 continue
             log = open(self.log_dir / f'{name}.log', 'ab')
             self._logs.append(log)
-            # The defaults, then the file: what the user gives after --ros-args (-p ...) overrides both.
-            cmd = [sys.executable, '-m', f'fivebar_packing.nodes.{name}', '--ros-args', *self.defaults,
-                   '--params-file', str(self.params_file), *self.ros_args[1:]]
-            if name == 'can_bridge_node':  # last, over the user's: this process drives its lifecycle
-                cmd += ['-p', 'autostart:=false']
-            if name == 'recorder':
-                cmd = [sys.executable, '-m', 'fivebar_packing.cli.record', *(self.recorder or [])]
             # Own sessions: Ctrl-C reaches only packing_cell, which then stops them in order. And
             # should packing_cell die without that (SIGKILL), the kernel sends them SIGINT.
-            self.procs[name] = subprocess.Popen(_interrupted_when_parent_dies(cmd), stdout=log,
+            self.procs[name] = subprocess.Popen(_interrupted_when_parent_dies(self.command(name)), stdout=log,
                                                 stderr=subprocess.STDOUT, start_new_session=True)
+
+    def command(self, name: str) -> list[str]:
+        """The command line of one of NODES, or of the recorder."""
+        if name == 'recorder':
+            return [sys.executable, '-m', 'fivebar_packing.cli.record', *(self.recorder or [])]
+        # The file first: what the user gives after --ros-args (-p ...) overrides it.
+        cmd = [sys.executable, '-m', f'fivebar_packing.nodes.{name}', '--ros-args', '--params-file',
+               str(self.params_file), *self.ros_args[1:], *self.defaults]
+        if name == 'can_bridge_node':  # last, over the user's: this process drives its lifecycle
+            cmd += ['-p', 'autostart:=false']
+        return cmd
 
     def last_line(self, name: str) -> str:
         """The last non-empty line of a node's log (why it exited, as a rule)."""
@@ -380,9 +411,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     log_dir = args.log_dir or place / 'logs'
-    # Before the parameters file, which (like the user's -p) may set them otherwise.
-    defaults = ['-r', f'__ns:={ns}', '-p', f'state_dir:={place / "state"}',
-                '-p', f'can_log_file:={log_dir / "can.log"}']
     recorder = _recorder_args(args, ns, ap)
     if args.http not in (None, 'off'):
         try:
@@ -393,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
     this_host_only()  # the nodes inherit it
-    cell = Cell(params_file, ros_args, log_dir, recorder, defaults)
+    cell = Cell(params_file, ros_args, log_dir, recorder, cell_defaults(ns, place, log_dir, params_file, ros_args))
     cell.start(FIRST)
     page = Page(args.http, ns, log_dir) if args.http != 'off' else None
     ctx = Context()
@@ -412,8 +440,10 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_node(node)
     interrupted = False
     code = 0
-    print(f'packing_cell: cell {ns}: synthesis_node started (logs in {log_dir}, state in '
-          f'{_state_dir(params_file, ros_args, place / "state")}), parameters {params_file}', flush=True)
+    state_dir = _given_or(params_file, ros_args, ns, 'synthesis_node', 'state_dir', place / 'state')
+    can_log = _given_or(params_file, ros_args, ns, 'can_bridge_node', 'can_log_file', log_dir / 'can.log')
+    print(f'packing_cell: cell {ns}: synthesis_node started (logs in {log_dir}, CAN log {can_log}, state in '
+          f'{state_dir}), parameters {params_file}', flush=True)
     t_start = time.monotonic()
     motion = False  # trajectory_node and can_bridge_node started
     full_since: float | None = None
