@@ -6,6 +6,7 @@ codes and the CAN log's last frames. The deadlines are for a hang; rates belong 
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,6 +22,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
+
+from fivebar_packing.config import cell_dir
 
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
 
@@ -44,10 +47,10 @@ def client():
         yield lambda domain: stack.enter_context(outside_client(domain))
 
 
-def _logs(tmp_path, out=''):
+def _logs(tmp_path, out='', log_dir=None):
     """For a failure's message: the end of packing_cell's output and of each node's log."""
     parts = [out[-1500:]]
-    for log in sorted((tmp_path / 'logs').glob('*.log')):
+    for log in sorted((log_dir or tmp_path / 'logs').glob('*.log')):
         parts.append(f'--- {log.name}: ' + log.read_text(errors='replace')[-800:])
     return '\n'.join(parts)
 
@@ -142,23 +145,39 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
 
 @pytest.mark.slow
 def test_ctrl_c_stops_the_cell_and_the_can_log_ends_disabled(tmp_path, client):
+    """In a namespace of its own (--namespace, issue 20), its logs in that cell's default folder;
+    the CAN log where -p can_log_file says (explicit options win)."""
     env = _env(tmp_path, 80)
+    ns = f'cell_{os.getpid()}'
+    logs = cell_dir(f'/{ns}', int(env['ROS_DOMAIN_ID'])) / 'logs'
+    shutil.rmtree(logs.parent, ignore_errors=True)
     node, ex = client(env['ROS_DOMAIN_ID'])
-    events = []
-    node.create_subscription(String, '/fivebar/cycle_event', lambda m: events.append(m.data), 50)
+    events, default_cell = [], []
+    node.create_subscription(String, f'/{ns}/cycle_event', lambda m: events.append(m.data), 50)
+    node.create_subscription(String, '/fivebar/cycle_event', lambda m: default_cell.append(m.data), 50)
     cell_out = tmp_path / 'cell.out'
     with cell_out.open('w') as f:
-        cell = subprocess.Popen([str(BIN / 'packing_cell'), *_cell_args(tmp_path)], env=env, stdout=f,
-                                stderr=subprocess.STDOUT, start_new_session=True)
+        cell = subprocess.Popen([str(BIN / 'packing_cell'), '--namespace', ns, '--plain', *_cell_args(tmp_path)[3:]],
+                                env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        assert spin_for(ex, 120.0, lambda: len(events) >= 2), f'no cycle events: {events}\n' + _logs(tmp_path)
-        cell.send_signal(signal.SIGINT)  # Ctrl-C: to packing_cell alone, as a terminal's would
-        # a generous deadline: only a hang fails it (the stop is timed in bench/)
-        cell.wait(timeout=60)
+        try:
+            assert spin_for(ex, 120.0, lambda: len(events) >= 2), \
+                f'no cycle events: {events}\n' + _logs(tmp_path, cell_out.read_text(), logs)
+            cell.send_signal(signal.SIGINT)  # Ctrl-C: to packing_cell alone, as a terminal's would
+            # a generous deadline: only a hang fails it (the stop is timed in bench/)
+            cell.wait(timeout=60)
+        finally:
+            stop_process(cell, timeout=10.0)
+        out = cell_out.read_text()
+        assert cell.returncode == 0, _logs(tmp_path, out, logs)
+        assert f'packing_cell: cell /{ns}: synthesis_node started (logs in {logs}, CAN log {tmp_path / "can.log"}, ' \
+               f'state in {tmp_path / "state"})' in out, out[:2000]
+        assert {p.name for p in logs.iterdir()} == {'synthesis_node.log', 'trajectory_node.log',
+                                                    'can_bridge_node.log', 'fivebar_web.log'}
+        assert 'crank profile received' in out
     finally:
-        stop_process(cell, timeout=10.0)
-    out = cell_out.read_text()
-    assert cell.returncode == 0, _logs(tmp_path, out)
+        shutil.rmtree(logs.parent, ignore_errors=True)
+    assert not default_cell  # nothing under /fivebar
     last = out.strip().splitlines()[-1]
     assert last.startswith('packing_cell: interrupted after'), last
     assert "node exit codes {'trajectory_node': 0, 'can_bridge_node': 0, 'synthesis_node': 0}" in last, last
