@@ -42,24 +42,15 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(200 + os.getpid() % 30))
 
 from fivebar_packing._motor_core.testing import measure_floor  # noqa: E402
-from fivebar_packing.cli.probe import CellProbe, process_tree, tree_usage  # noqa: E402
+from fivebar_packing.cli.probe import CellProbe, cpu_by_process, tree_usage  # noqa: E402
 from fivebar_packing.drives.logstats import bus_timing, read_log  # noqa: E402
 
 
 def per_process_cpu(pid: int) -> dict[str, float]:
     """CPU seconds so far of each process of the tree, by name (the node's module, or the command)."""
     out: dict[str, float] = {}
-    for p in process_tree(pid):
-        try:
-            fields = Path(f'/proc/{p}/stat').read_text().rsplit(')', 1)[1].split()
-            cmd = Path(f'/proc/{p}/cmdline').read_bytes().split(b'\0')
-        except (OSError, IndexError):
-            continue
-        name = next((c.decode().rsplit('.', 1)[-1] for c in cmd if c.startswith(b'fivebar_packing.nodes.')),
-                    Path(cmd[0].decode() if cmd and cmd[0] else str(p)).name)
-        if b'packing_cell' in b' '.join(cmd[:2]):
-            name = 'packing_cell'
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    for name, s in cpu_by_process(pid).values():
+        out[name] = out.get(name, 0.0) + s
     return out
 
 

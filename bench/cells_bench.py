@@ -28,29 +28,12 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
-from fivebar_packing.cli.probe import process_tree  # noqa: E402
+from fivebar_packing.cli.probe import cpu_by_process  # noqa: E402
 from fivebar_packing.config import cell_dir  # noqa: E402
 
 DONE = re.compile(r'packing_cell: (done|interrupted) after (\d+) cycles, (\d+) packages placed .*; '
                   r'(\d+) stream-stall recoveries; node exit codes (.*)$')
 PROFILE = re.compile(r'crank profile received after ([\d.]+) s')
-
-
-def cpu_by_process(pid: int) -> dict[int, tuple[str, float]]:
-    """{pid: (name, CPU seconds so far)} over pid's process tree (a node by its module's name)."""
-    out = {}
-    for p in process_tree(pid):
-        try:
-            fields = Path(f'/proc/{p}/stat').read_text().rsplit(')', 1)[1].split()
-            cmd = Path(f'/proc/{p}/cmdline').read_bytes().split(b'\0')
-        except (OSError, IndexError):
-            continue
-        if not cmd[0]:
-            continue  # a zombie's: its last sample while it ran stays
-        module = next((c.decode().rsplit('.', 1)[-1] for c in cmd if c.startswith(b'fivebar_packing.')), None)
-        name = 'packing_cell' if p == pid else module or Path(cmd[0].decode()).name
-        out[p] = (name, (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK'))
-    return out
 
 
 def summary(out: str, code: int | None, cycles: int) -> dict[str, Any]:
@@ -88,7 +71,7 @@ def run(cells: int, cycles: int, base_domain: int, timeout_s: float) -> list[dic
     while any(w is None for w in walls) and time.monotonic() < end:
         for i, (_, _, _, p, t0) in enumerate(procs):
             if walls[i] is None:
-                cpu[i].update(cpu_by_process(p.pid))  # the last sample of each process stays
+                cpu[i].update(cpu_by_process(p.pid))  # the last sample of each process while it ran stays
                 if p.poll() is not None:
                     walls[i] = time.monotonic() - t0
         time.sleep(1.0)

@@ -184,3 +184,22 @@ def tree_usage(pid: int) -> tuple[float, int]:
         except (OSError, IndexError, ValueError):
             continue
     return cpu, rss
+
+
+def cpu_by_process(pid: int) -> dict[int, tuple[str, float]]:
+    """{pid: (name, CPU seconds so far)} over pid's process tree: a node by its module's last
+    part (trajectory_node), packing_cell by its name, anything else by its executable. A zombie
+    (no command line any more) is left out: its last sample while it ran is the one to keep."""
+    out = {}
+    for p in process_tree(pid):
+        try:
+            fields = Path(f'/proc/{p}/stat').read_text().rsplit(')', 1)[1].split()
+            cmd = Path(f'/proc/{p}/cmdline').read_bytes().split(b'\0')
+        except (OSError, IndexError):
+            continue
+        if not cmd[0]:
+            continue
+        module = next((c.decode().rsplit('.', 1)[-1] for c in cmd if c.startswith(b'fivebar_packing.')), None)
+        name = 'packing_cell' if b'packing_cell' in b' '.join(cmd[:2]) else module or Path(cmd[0].decode()).name
+        out[p] = (name, (int(fields[11]) + int(fields[12])) / CLK_TCK)
+    return out
