@@ -48,7 +48,8 @@ def summary(out: str, code: int | None, cycles: int) -> dict[str, Any]:
         node_exit_codes=last.group(5) if last else None,
         profile_after_s=float(profile.group(1)) if profile else None,
         errors=[line for line in out.splitlines() if line.startswith('packing_cell: ') and
-                ('not cycling' in line or 'no crank profile' in line or 'exited with code' in line)],
+                any(w in line for w in ('not cycling', 'no crank profile', 'exited with code', 'killed'))]
+        + (['Traceback'] if 'Traceback (most recent call last)' in out else []),
     )
 
 
@@ -95,12 +96,13 @@ def run(cells: int, cycles: int, base_domain: int, timeout_s: float) -> list[dic
 
 
 def table(rows: list[dict[str, Any]], cycles: int) -> str:
-    head = f'| cell | exit | placed (of {2 * cycles}) | stops recovered | profile after | wall | CPU | logs |'
+    head = (f'| cell | exit | placed (of {2 * cycles}) | stops recovered | profile after | wall | CPU | '
+            'node exit codes | logs |')
     lines = [head, '|' + '---|' * (head.count('|') - 1)]
     for r in rows:
         lines.append(f"| {r['namespace']} (domain {r['domain']}) | {r['exit_code']} | {r['placed']} | "
                      f"{r['recoveries']} | {r['profile_after_s']} s | {r['wall_s']} s | "
-                     f"{sum(r['cpu_s'].values()):.0f} s | {r['logs']} |")
+                     f"{sum(r['cpu_s'].values()):.0f} s | {r['node_exit_codes']} | {r['logs']} |")
     return '\n'.join(lines)
 
 

@@ -41,6 +41,7 @@ before it stops the node.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shlex
 import signal
@@ -183,6 +184,15 @@ def cell_namespace_arg(given: str | None, ros_args: list[str]) -> str:
     return ns or by_remap or '/fivebar'
 
 
+def _kill(p: subprocess.Popen[bytes]) -> None:
+    """SIGKILL, and reap it if that comes within 10 s. On a host at a load of 38 (four cells and
+    others, bench/cells_bench.py) a killed node was not reaped within 1 s, and the wait's
+    TimeoutExpired ended packing_cell before its last line."""
+    p.kill()
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        p.wait(10.0)
+
+
 class Cell:
     """The child processes and the operator's view of them."""
 
@@ -242,11 +252,13 @@ class Cell:
                 continue
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-                try:  # the recorder's last chunk, indexes and footer are worth a longer wait
-                    p.wait(10.0 if name == 'recorder' else timeout)
+                grace = 10.0 if name == 'recorder' else timeout  # the recorder's footer is worth a longer wait
+                try:
+                    p.wait(grace)
                 except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(1.0)
+                    print(f'packing_cell: {name} did not end within {grace:g} s of SIGINT: killed', file=sys.stderr,
+                          flush=True)
+                    _kill(p)
             codes[name] = p.returncode
         for log in self._logs:
             log.close()
@@ -291,8 +303,7 @@ class Page:
             try:
                 self.proc.wait(5.0)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(1.0)
+                _kill(self.proc)
         self._log.close()
         return self.proc.returncode
 
