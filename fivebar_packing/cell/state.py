@@ -7,6 +7,7 @@ The state file (state_dir/state.json) holds the last good result; it is written 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..config import shipped_config
 from ..linkage.kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from ..linkage.layout import GeometryError
 from ..linkage.path import DesiredPath, PointsError, default_points_file, load_points, path_from_geometry
@@ -143,11 +145,63 @@ def paper_state(req: CellRequest, mechanism_file: Path) -> dict[str, Any]:
     return state_doc(mech, int(doc['branch_ab']), int(doc['branch_fe']), profile, metrics, 'paper Table 11', path)
 
 
+# The start-up profile of the shipped mechanism, kept beside state.json: computing it takes a core
+# for about 3 s, and several cells starting at once on one machine each computed it (issue 20).
+STARTUP_FILE = 'startup.json'
+# What the start-up profile is computed by: a change in any of these files computes it anew.
+_STARTUP_CODE = ('cell', 'linkage', 'motion', 'synthesis')
+
+
+def startup_key(req: CellRequest, mechanism_file: Path) -> str:
+    """What the start-up profile depends on, hashed: the request, the mechanism, path and servo
+    files, and the package's code that computes it (its version alone is not bumped by every
+    change while it is developed). OSError for a file that cannot be read."""
+    h = hashlib.sha256(f'{STATE_VERSION}\n{json.dumps(asdict(req), sort_keys=True)}'.encode())
+    path_file = Path(req.geometry_file or req.points_file or default_points_file())
+    servo_file = Path(req.servo_file) if req.servo_file else shipped_config('servo.yaml')
+    package = Path(__file__).resolve().parents[1]
+    code = sorted(f for d in _STARTUP_CODE for f in (package / d).glob('*.py'))
+    for f in (mechanism_file, path_file, servo_file, *code):
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def startup_state(req: CellRequest, mechanism_file: Path, state_dir: Path) -> tuple[dict[str, Any], bool]:
+    """paper_state(req, mechanism_file), from state_dir/startup.json when that was computed for
+    the same key, else computed and saved there (atomically; a folder that cannot be written is
+    logged and only costs the next start the same work). Returns (the state, whether it came from
+    the file)."""
+    try:
+        key = startup_key(req, mechanism_file)
+    except OSError:
+        return paper_state(req, mechanism_file), False  # paper_state names the unreadable file
+    try:
+        doc = json.loads((state_dir / STARTUP_FILE).read_text())
+        if isinstance(doc, dict) and doc.get('startup_key') == key:
+            doc_profile(doc)
+            return doc, True
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        _log.warning('%s unusable, computing the start-up profile again (%s: %s)', state_dir / STARTUP_FILE,
+                     type(exc).__name__, exc)
+    doc = dict(paper_state(req, mechanism_file), startup_key=key)
+    try:
+        _write_atomic(state_dir, STARTUP_FILE, doc)
+    except (OSError, TypeError, ValueError) as exc:
+        _log.warning('cannot keep the start-up profile in %s (%s)', state_dir, exc)
+    return doc, False
+
+
 def save_state(state_dir: Path, doc: dict[str, Any]) -> Path:
     """Write state.json atomically: a temporary file in the same folder, fsync, then rename."""
+    return _write_atomic(state_dir, 'state.json', doc)
+
+
+def _write_atomic(state_dir: Path, name: str, doc: dict[str, Any]) -> Path:
     state_dir.mkdir(parents=True, exist_ok=True)
-    target = state_dir / 'state.json'
-    fd, tmp = tempfile.mkstemp(prefix='.state.', suffix='.tmp', dir=state_dir)
+    target = state_dir / name
+    fd, tmp = tempfile.mkstemp(prefix=f'.{Path(name).stem}.', suffix='.tmp', dir=state_dir)
     try:
         with os.fdopen(fd, 'w') as fh:
             json.dump(doc, fh)

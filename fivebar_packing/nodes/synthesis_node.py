@@ -236,15 +236,17 @@ class SynthesisNode(Node):
             except ValueError as exc:
                 self.get_logger().warning(f'{state_dir / "state.json"} unusable ({exc}); using the shipped mechanism')
         req = self.params.request()
+        mechanism_file = shipped_config('paper_mechanism.yaml')
         try:
-            doc = cell.paper_state(req, shipped_config('paper_mechanism.yaml'))
+            doc, kept = cell.startup_state(req, mechanism_file, state_dir)
         except LimitError as exc:
             # Come up anyway: at the fastest timing within the limits, and say so.
             self.get_logger().error(f'cycle_s {req.cycle_s} s breaks the servo limits ({exc}); '
                                     'timing the start profile as cycle_s: auto instead')
-            doc = cell.paper_state(replace(req, cycle_s=None), shipped_config('paper_mechanism.yaml'))
+            doc, kept = cell.startup_state(replace(req, cycle_s=None), mechanism_file, state_dir)
+        where = f'kept in {state_dir / cell.STARTUP_FILE}' if kept else 'computed now'
         self.get_logger().info(f"no saved result in {state_dir}: using the paper's mechanism (Table 11), cycle "
-                               f"{doc['cycle_s']:.2f} s")
+                               f"{doc['cycle_s']:.2f} s (start profile {where})")
         return doc
 
     def _publish(self, doc: dict[str, Any]) -> None:

@@ -155,7 +155,8 @@ def _canon(doc: Any) -> str:
 
 
 def _temps(state_dir: Path) -> set[str]:
-    return {p.name for p in state_dir.iterdir() if p.name != 'state.json'}
+    """The folder's files but state.json and the kept start-up profile (cell.state.STARTUP_FILE)."""
+    return {p.name for p in state_dir.iterdir() if p.name not in ('state.json', 'startup.json')}
 
 
 class Cell:
