@@ -147,6 +147,7 @@ class CanBridgeNode(LifecycleNode):
         self.stream_count = 0  # setpoint messages taken (diagnostics: the stream rate)
         self._stream_mark = (time.monotonic(), 0)
         self._take_interval = 0.008
+        self.wakes = 0  # the feedback thread's loop turns: a few hundred a second, whatever the state
         self._streams = SetpointStreams()
         # One owner: the feedback thread brings the bridge up and is the only thread that changes
         # it (recover, which may replace its core; fault injection; new limits). Service and
@@ -331,13 +332,17 @@ class CanBridgeNode(LifecycleNode):
                     self.get_logger().warning(f'autostart: {exc}')
         next_feedback = next_take = time.monotonic()
         while self._running:
+            self.wakes += 1
             self._serve_requests()
             now = time.monotonic()
             # what falls due within half a take interval is done in this wake too: one wake
             # for both where their periods nearly meet (each wake costs the GIL and a snapshot)
             soon = now + 0.5 * self._take_interval
-            if soon >= next_take and self._active:
-                self._take_setpoints()
+            if soon >= next_take:
+                # inactive (unconfigured, a failed bring-up, deactivated): nothing to take, but
+                # the take time moves on all the same; left in the past, it made this loop spin
+                if self._active:
+                    self._take_setpoints()
                 next_take = now + self._take_interval
             if soon >= next_feedback:
                 self._publish_joint_states(self.bridge.poll())

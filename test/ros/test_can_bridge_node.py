@@ -144,6 +144,10 @@ def test_a_failed_bring_up_publishes_the_fault_and_recover_brings_up_again(harne
     assert reason.startswith('bring-up failed') and 'crank_fe' in reason, reason
     wait_for(lambda: diags and diags[-1].status[0].level == DiagnosticStatus.ERROR, 5.0, 'diagnostics at ERROR')
     assert 'bring-up failed' in diags[-1].status[0].message and 'crank_fe' in diags[-1].status[0].message
+    # the feedback thread idles at its rates in the fault too (it once spun here, a core a cell)
+    w0 = node.wakes
+    time.sleep(1.0)
+    assert node.wakes - w0 < 2000, f'{node.wakes - w0} loop turns in 1 s'
     still = harness.call(probe, Trigger, '/fivebar/can_bridge/recover')
     assert not still.success and 'crank_fe' in still.message, still.message
     assert _state(states) == 'fault'
