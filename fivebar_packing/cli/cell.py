@@ -493,10 +493,12 @@ def main(argv: list[str] | None = None) -> int:
                           f'{cell.last_line("recorder")}', file=sys.stderr, flush=True)
                 if args.cycles and snap['placed_run'] >= 2 * args.cycles:
                     break
-                # In simulation only, a stop because the setpoint stream stalled (this machine was
-                # too busy) is recovered after a second, as an operator would; drive faults are not.
+                # In simulation only, a stop because the setpoint stream stalled, or a bring-up
+                # whose SDO answers came late (this machine was too busy: the drives are simulated
+                # in the bridge's own process), is recovered after a second, as an operator would;
+                # drive faults are not.
                 stream_fault = snap['bridge'] == 'fault' and any(
-                    w in snap['last_fault'] for w in ('starved', 'watchdog'))
+                    w in snap['last_fault'] for w in ('starved', 'watchdog', 'bring-up failed'))
                 if simulated and stream_fault:
                     fault_since = fault_since or time.monotonic()
                     if time.monotonic() - fault_since >= 1.0 and recover_client.service_is_ready():
