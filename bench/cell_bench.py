@@ -32,11 +32,13 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
+BIN = Path(sys.executable).parent  # whose packing_cell is measured (--cell-bin)
+CHROMIUM = '/usr/bin/chromium'
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(200 + os.getpid() % 30))
@@ -59,13 +61,14 @@ def _mode(values: list[int]) -> int | None:
 
 
 def measure(rate: int, duration: float, workdir: Path, soak: bool = False, params: tuple[str, ...] = (),
-            cell_args: tuple[str, ...] = ('--http', 'off'), observe: Any = None) -> dict:
+            cell_args: tuple[str, ...] = ('--http', 'off'), observe: Any = None, cell_bin: Path = BIN) -> dict:
     """One measured stretch of the cell at `rate`. cell_args: packing_cell's own options (by
     default no operator page, as before it had one); observe(out_path) -> context manager, entered
     once the cell cycles and held over the stretch (bench/observers_ab.py: a browser on the page)."""
     log = workdir / f'can_{rate}.log'
-    cmd = [str(BIN / 'packing_cell'), '--plain', '--log-dir', str(workdir / f'logs_{rate}'), *cell_args, '--ros-args',
-           '-p', f'motor_rate_hz:={rate}', '-p', f'can_log_file:={log}', '-p', f'state_dir:={workdir / "state"}']
+    cmd = [str(cell_bin / 'packing_cell'), '--plain', '--log-dir', str(workdir / f'logs_{rate}'), *cell_args,
+           '--ros-args', '-p', f'motor_rate_hz:={rate}', '-p', f'can_log_file:={log}',
+           '-p', f'state_dir:={workdir / "state"}']
     for p in params:
         cmd += ['-p', p]
     # its status lines go to a file: a pipe nobody reads fills in minutes and blocks packing_cell
@@ -141,6 +144,30 @@ def measure(rate: int, duration: float, workdir: Path, soak: bool = False, param
     return row
 
 
+@contextlib.contextmanager
+def page_open(cell_out: Path) -> Iterator[None]:
+    """Headless chromium on the operator page whose URL packing_cell printed into cell_out."""
+    from playwright.sync_api import sync_playwright
+
+    end, url = time.monotonic() + 60.0, ''
+    while not url and time.monotonic() < end:
+        url = next((line.split(' at ', 1)[1].strip() for line in cell_out.read_text().splitlines()
+                    if line.startswith('packing_cell: operator page at ')), '')
+        time.sleep(0.2)
+    if not url:
+        raise RuntimeError(f'packing_cell printed no operator page URL into {cell_out}')
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True)
+        try:
+            page = browser.new_page(viewport={'width': 1280, 'height': 900})
+            page.goto(url)
+            page.wait_for_function("document.querySelector('#state') && "
+                                   "document.querySelector('#state').textContent !== ''", timeout=30_000)
+            yield
+        finally:
+            browser.close()
+
+
 def floor_stats(late_ns, period: float) -> dict:
     """p50/p99/max wake-up lateness (ms) of the floor loop, and its periods missed (late by one or more)."""
     if len(late_ns) == 0:
@@ -159,11 +186,23 @@ def main() -> None:
     ap.add_argument('--soak', action='store_true', help='also record counters, following error and memory')
     ap.add_argument('--out', type=Path, default=ROOT / 'bench' / 'results' / 'cell.json')
     ap.add_argument('--param', action='append', default=[], help='name:=value for the nodes (repeatable)')
+    ap.add_argument('--observers', action='store_true',
+                    help='the cell recording (--record) with its operator page open in headless chromium')
+    ap.add_argument('--cell-bin', type=Path, default=BIN,
+                    help="the bin folder whose packing_cell is measured (another checkout's .venv/bin: "
+                    'bench/cell_ab.py), with this checkout\'s probe and floor loop')
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix='fivebar_bench_') as tmp:
         for rate in args.rates:
-            rows.append(measure(rate, args.duration, Path(tmp), soak=args.soak, params=tuple(args.param)))
+            work = Path(tmp) / str(rate)
+            work.mkdir()
+            extra: dict[str, Any] = {}
+            if args.observers:
+                extra = dict(cell_args=('--record', str(work / 'cell.mcap')), observe=page_open)
+            rows.append(measure(rate, args.duration, work, soak=args.soak, params=tuple(args.param),
+                                cell_bin=args.cell_bin.resolve(), **extra))
+            rows[-1]['observers'] = args.observers
             print_row(rows[-1])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(dict(machine=machine(), rows=rows), indent=1))

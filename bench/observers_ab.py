@@ -17,44 +17,16 @@ bench/results/observers_ab.json.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
 import sys
 import tempfile
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from cell_bench import ROOT, machine, measure
+from cell_bench import ROOT, machine, measure, page_open
 
 NODES = ('synthesis_node', 'trajectory_node', 'can_bridge_node')
-CHROMIUM = '/usr/bin/chromium'
-
-
-@contextlib.contextmanager
-def page_open(cell_out: Path) -> Iterator[None]:
-    """Headless chromium on the operator page whose URL packing_cell printed into cell_out."""
-    from playwright.sync_api import sync_playwright
-
-    end, url = time.monotonic() + 60.0, ''
-    while not url and time.monotonic() < end:
-        url = next((line.split(' at ', 1)[1].strip() for line in cell_out.read_text().splitlines()
-                    if line.startswith('packing_cell: operator page at ')), '')
-        time.sleep(0.2)
-    if not url:
-        raise RuntimeError(f'packing_cell printed no operator page URL into {cell_out}')
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True)
-        try:
-            page = browser.new_page(viewport={'width': 1280, 'height': 900})
-            page.goto(url)
-            page.wait_for_function("document.querySelector('#state') && "
-                                   "document.querySelector('#state').textContent !== ''", timeout=30_000)
-            yield
-        finally:
-            browser.close()
 
 
 def condition(name: str, rate: int, duration: float, tmp: Path, k: int) -> dict:

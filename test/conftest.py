@@ -43,17 +43,17 @@ _SLOW_RUN: dict[str, float] = {}  # node id -> seconds (set-up, call and teardow
 _SLOW_SETUP: dict[str, float] = {}  # set-up times of slow tests not (yet) run
 
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
-    outcome = yield
-    if item.get_closest_marker('slow') is not None:
-        report = outcome.get_result()
-        if report.when == 'call' or item.nodeid in _SLOW_RUN:  # ran (not skipped or failed at set-up)
-            _SLOW_RUN[item.nodeid] = _SLOW_RUN.get(item.nodeid, 0.0) + report.duration
-        elif report.when == 'setup':
-            _SLOW_SETUP[item.nodeid] = report.duration
-        if report.when == 'call':
-            _SLOW_RUN[item.nodeid] += _SLOW_SETUP.pop(item.nodeid, 0.0)
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Set-up, call and teardown times of the slow tests that ran. A logreport hook, not a
+    makereport one, so that it sees the reports of pytest-xdist's workers too (in the controller)."""
+    if 'slow' not in report.keywords:
+        return
+    if report.when == 'call' or report.nodeid in _SLOW_RUN:  # ran (not skipped or failed at set-up)
+        _SLOW_RUN[report.nodeid] = _SLOW_RUN.get(report.nodeid, 0.0) + report.duration
+    elif report.when == 'setup':
+        _SLOW_SETUP[report.nodeid] = report.duration
+    if report.when == 'call':
+        _SLOW_RUN[report.nodeid] += _SLOW_SETUP.pop(report.nodeid, 0.0)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
