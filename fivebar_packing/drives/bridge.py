@@ -14,9 +14,10 @@ own that never takes the GIL. Python only configures it and reads it:
   TPDO2: velocity actual 0x606C; all synchronous), then NMT start. The core then starts SYNC and
   walks the CiA 402 state machine to Operation Enabled.
 * Setpoint windows go to the core (`submit`), which checks them and takes the newest each period.
-* The CAN log keeps python-can's writers (.log, .asc, .blf): the core hands every frame, sent and
-  received, through a ring that a Python thread drains; frames the ring had no room for are
-  counted and written into the log as such.
+* The CAN log: the core hands every frame, sent and received, through a ring. For candump `.log`
+  the core drains it itself, on a native thread of its own (native/canlog.hpp), in python-can's
+  lines; for `.asc` and `.blf` a Python thread drains it into python-can's writers. Frames the
+  ring had no room for are counted and written into the log as such (a `.lost` note beside a `.log`).
 
 Faults stop BOTH axes, because the linkage couples them: quick stop on both while moving, or hold
 at the last target when at rest. Nothing moves again until `recover()`.
@@ -41,7 +42,7 @@ import canopen
 import numpy as np
 
 from ..realtime import realtime_priority
-from .corebus import CoreBus, FrameLog
+from .corebus import CandumpLog, CoreBus, FrameLog, open_frame_log
 from .driver import Driver, SteppedClock, SteppedDriver, ThreadedDriver
 from .native import mc
 from .setpoints import JointCalibration, JointLimits, SetpointWindow, interpolation_period
@@ -52,8 +53,8 @@ MODE_CSP = 8  # 0x6060 modes of operation: cyclic synchronous position
 SYNC_OVERFLOW = mc.SYNC_OVERFLOW  # 0x1019: the SYNC counter runs 1..240
 MASTER_NODE_ID = 127  # this master's heartbeat id (0x77F), which the drives consume (0x1016)
 ABORT_QUICK_STOP = 3  # 0x6007 abort connection option code: quick stop on a communication error
-LOG_DRAIN_S = 0.05
-# The log writer's thread holds the GIL for a few ms every LOG_DRAIN_S; it runs SCHED_FIFO (where
+LOG_DRAIN_S = 0.05  # both writers drain the log ring this often (the native one on its own thread)
+# The Python log writer's thread (.asc, .blf) holds the GIL for a few ms every LOG_DRAIN_S; it runs SCHED_FIFO (where
 # permitted) so that an ordinary task never preempts it while it holds the GIL that the node's
 # feedback thread, which hands the core its windows, waits for (priority inversion).
 LOG_PRIORITY = 14
@@ -195,7 +196,7 @@ class CanBridge:
         self.core = mc.Core(self.bus, core_config(self.cfg, self.wall_offset))
         self.loop = self.driver.make_loop(self.core)
         self._state_seq = 0
-        self._log: FrameLog | None = None
+        self._log: FrameLog | CandumpLog | None = None
         self._log_thread: threading.Thread | None = None
         self._log_stop = threading.Event()
         self._network: canopen.Network | None = None
@@ -304,8 +305,16 @@ class CanBridge:
         self._network = net = canopen.Network(bus)
         self.driver.connect(net)
         if cfg.can_log_file:
-            self._log = FrameLog(cfg.can_log_file, self.wall_offset, cfg.channel)
-            if self.driver.drains_log_on_a_thread():
+            threaded = self.driver.drains_log_on_a_thread()
+            try:
+                self._log = open_frame_log(self.core, cfg.can_log_file, self.wall_offset, cfg.channel,
+                                           LOG_DRAIN_S if threaded else 0.0)
+            except OSError as exc:
+                raise BringUpError(f'bring-up failed: can_log_file {cfg.can_log_file!r}: '
+                                   f'{exc.strerror or exc}') from exc
+            except ValueError as exc:  # a format python-can does not write, a channel no log line can carry
+                raise BringUpError(f'bring-up failed: can_log_file {cfg.can_log_file!r}: {exc}') from exc
+            if threaded and not self._log.native:
                 self._log_thread = threading.Thread(target=self._log_loop, name='can_log', daemon=True)
                 self._log_thread.start()
         for i, cal in enumerate(cfg.joints):
@@ -496,7 +505,7 @@ class CanBridge:
     # -- the log --------------------------------------------------------------------------------
     def _drain_log(self) -> None:
         if self._log is not None:
-            self._log.write(self.core.pop_log(), self.core.snapshot(False).log_dropped)
+            self._log.drain()
 
     def _log_loop(self) -> None:
         realtime_priority(LOG_PRIORITY)

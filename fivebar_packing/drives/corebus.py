@@ -1,5 +1,6 @@
 """The motor core as python-can sees it: its frames as Messages, a bus for the canopen library's
-bring-up (`CoreBus`), and the CAN log written with python-can's own writers (`FrameLog`)."""
+bring-up (`CoreBus`), and the CAN log: candump `.log` written by the core itself (`CandumpLog`),
+the other formats with python-can's own writers (`FrameLog`)."""
 
 from __future__ import annotations
 
@@ -56,14 +57,22 @@ class CoreBus(can.BusABC):
 
 
 class FrameLog:
-    """python-can's own writer (.log, .asc, .blf by extension) for every frame through the core."""
+    """python-can's own writer (.asc, .blf, ... by extension) for every frame through the core,
+    drained by a Python thread (`native` False)."""
 
-    def __init__(self, path: str, wall_offset: float, channel: str):
+    native = False
+
+    def __init__(self, core: Any, path: str, wall_offset: float, channel: str):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         self.path = path
+        self._core = core
         self._writer = can.Logger(path)
         self._wall_offset, self._channel = wall_offset, channel
         self._lost = 0
+
+    def drain(self) -> None:
+        """The core's log ring into the writer, and the frames it had no room for as lost."""
+        self.write(self._core.pop_log(), self._core.snapshot(False).log_dropped)
 
     def write(self, frames: list[tuple[int, int, int, bytes]], lost: int) -> None:
         for f in frames:
@@ -83,3 +92,32 @@ class FrameLog:
 
     def stop(self) -> None:
         self._writer.stop()
+
+
+class CandumpLog:
+    """The candump log (.log) the core writes itself, on a native thread of its own that drains
+    the log ring every `drain_s` (0: at each `drain`, a stepped clock), in python-can's
+    CanutilsLogWriter's lines byte for byte (native/canlog.hpp): no Python, no GIL per frame."""
+
+    native = True
+
+    def __init__(self, core: Any, path: str, wall_offset: float, channel: str, drain_s: float):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._core = core
+        core.open_log(path, wall_offset, channel, drain_s)
+
+    def drain(self) -> None:
+        """Everything in the ring written out now."""
+        self._core.flush_log()
+
+    def stop(self) -> None:
+        self._core.close_log()
+
+
+def open_frame_log(core: Any, path: str, wall_offset: float, channel: str, drain_s: float) -> FrameLog | CandumpLog:
+    """The log of every frame through `core`, by the file's extension: `.log` written natively,
+    any other format python-can writes (.asc, .blf; ValueError for one it does not) by python-can."""
+    if Path(path).suffix.lower() == '.log':  # as python-can picks its writer; '.log.gz' stays python-can's
+        return CandumpLog(core, path, wall_offset, channel, drain_s)
+    return FrameLog(core, path, wall_offset, channel)

@@ -5,6 +5,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <cerrno>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -44,6 +45,13 @@ py::list frames_out(const std::vector<Frame>& v) {
 }
 
 namespace {
+
+// OSError (FileNotFoundError, PermissionError, ...) of errno `e`, naming the file.
+[[noreturn]] void raise_os_error(int e, const std::string& path) {
+  errno = e;
+  PyErr_SetFromErrnoWithFilename(PyExc_OSError, path.c_str());
+  throw py::error_already_set();
+}
 
 using Arr = py::array_t<double, py::array::c_style | py::array::forcecast>;
 
@@ -313,6 +321,38 @@ void bind_core(py::module_& m) {
              }
              return frames_out(v);
            }, py::arg("max") = 100000, "(t_ns, id, flags, data) of frames sent (FLAG_TX) and received, in order")
+      .def("open_log", [](Core& c, const std::string& path, double wall_offset_s, const std::string& channel,
+                          double drain_s) {
+             int e = 0;
+             std::string why;
+             {
+               py::gil_scoped_release nogil;
+               c.open_log(path, wall_offset_s, channel, drain_s, &e, &why);
+             }
+             if (e == EINVAL) throw py::value_error(why);
+             if (e == EEXIST) throw std::runtime_error(why);
+             if (e) raise_os_error(e, path);
+           }, py::arg("path"), py::arg("wall_offset_s"), py::arg("channel"), py::arg("drain_s") = 0.05,
+           "write every frame to `path` in candump format (truncated), stamped t_ns * 1e-9 + wall_offset_s; "
+           "drain_s > 0: a native thread drains the log ring every drain_s, 0: flush_log does. OSError names "
+           "the path")
+      .def("flush_log", [](Core& c) {
+             int e;
+             {
+               py::gil_scoped_release nogil;
+               e = c.flush_log();
+             }
+             if (e) raise_os_error(e, c.log_path());
+           }, "drain the log ring into the candump log and write it out now (OSError: a write failed)")
+      .def("close_log", [](Core& c) {
+             int e;
+             {
+               py::gil_scoped_release nogil;
+               e = c.close_log();
+             }
+             if (e) raise_os_error(e, c.log_path());
+           }, "the last frames written, the lost ones noted, fsync, closed (nothing when none is open; OSError: a "
+              "write failed)")
       .def("wait_event", &Core::wait_event, py::arg("timeout_s"), Release(),
            "True when a frame for Python arrived or the state changed since the last wait (waits up to timeout_s)")
       .def("snapshot", [](const Core& c, bool full) {

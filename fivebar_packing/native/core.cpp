@@ -23,6 +23,7 @@ Core::Core(Bus& bus, const Config& cfg) : impl_(new Impl(bus, cfg)) {
 }
 
 Core::~Core() {
+  impl_->canlog.close();  // its thread drains the log ring: ended first
   if (impl_->mail.efd >= 0) ::close(impl_->mail.efd);
   delete impl_;
 }

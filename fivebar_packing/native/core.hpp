@@ -32,7 +32,7 @@ constexpr int AGE_HIST_BINS = 1000;      // 0.1 ms bins: 0..100 ms setpoint age,
 constexpr double AGE_HIST_BIN_S = 100e-6;
 constexpr double MOVING_RAD_S = 0.05;    // above this a fault quick-stops rather than holds
 constexpr uint8_t SYNC_OVERFLOW = 240;   // 0x1019: the SYNC counter runs 1..240
-constexpr size_t LOG_RING_SIZE = 16384;  // frames sent and received, for the Python log thread
+constexpr size_t LOG_RING_SIZE = 16384;  // frames sent and received, for the log writer (canlog.hpp, or Python)
 constexpr size_t RX_RING_SIZE = 4096;    // frames for Python (SDO answers, NMT, EMCY, ...)
 constexpr size_t TX_RING_SIZE = 256;     // frames Python queued to send
 constexpr size_t CMD_RING_SIZE = 64;
@@ -146,13 +146,21 @@ class Core {
   uint64_t command(Command c, const char* text = "");
   bool send_frame(const Frame& f);    // a non-cyclic frame (SDO, NMT) from Python, sent at the next period
   bool recv_frame(Frame& f);          // frames for Python (SDO answers, NMT, heartbeats, EMCY, unknown ids)
-  bool pop_log(Frame& f);             // every frame sent and received, in order
+  bool pop_log(Frame& f);             // every frame sent and received, in order (no log open: see open_log)
   void snapshot(Snapshot& out, Timing* timing = nullptr) const;  // a consistent copy (with the histograms)
   // Outcome of command `seq` once completed (false while pending; for a command too old to be
   // remembered, the outcome of the last one completed).
   bool command_result(uint64_t seq, bool& ok, std::string& text) const;
   // Wait up to timeout_s for a frame for Python or a state change since the last wait; true if one came.
   bool wait_event(double timeout_s) const;
+  // The CAN log in candump format, written by the core (canlog.hpp): while open, it drains the log
+  // ring (drain_s > 0: on a thread of its own every drain_s; 0: at each flush_log). False: not
+  // opened, *err the errno (EEXIST one is open, EINVAL a bad argument, else open(2)'s), `why` the text.
+  bool open_log(const std::string& path, double wall_offset_s, const std::string& channel, double drain_s,
+                int* err, std::string* why);
+  int flush_log();  // the ring drained into the file and written out now; 0 or the first write's errno
+  int close_log();  // the last frames, the lost ones noted, fsync, closed; 0 or an errno (as flush_log)
+  std::string log_path() const;  // of the log open, or last opened ('' none)
 
   // ---- the loop thread (or a test) ------------------------------------------------------
   // One period: read every frame, send Python's frames, act on commands, check faults, sample

@@ -7,6 +7,7 @@
 //   walk.cpp       commands and the CiA 402 walk (enable, recover, close)
 //   supervise.cpp  the fault checks and the fault itself, the period statistics
 //   follow.cpp     the targets of each period and the RPDOs, SYNC and heartbeat that carry them
+//   canlog.cpp     the candump log, written from the log ring on a thread of its own (not the loop's)
 //
 // Nothing on the step path allocates, logs or waits on a lock.
 #pragma once
@@ -17,6 +18,7 @@
 #include <cstdint>
 #include <mutex>
 
+#include "canlog.hpp"
 #include "core.hpp"
 #include "util.hpp"
 
@@ -71,6 +73,7 @@ struct Handover {
   SpscRing<Frame, TX_RING_SIZE> tx;
   SpscRing<Frame, RX_RING_SIZE> rx;
   SpscRing<Frame, LOG_RING_SIZE> log;
+  std::atomic<uint64_t> log_lost{0};  // snap.log_dropped, for the CAN log's writer thread
   SpscRing<CmdMsg, CMD_RING_SIZE> cmds;
   int efd = -1;  // eventfd: readable when a frame for Python arrived or the state changed
 
@@ -149,6 +152,13 @@ struct Core::Impl {
   WalkState walk;
   Supervision sup;
   Cyclic cyc;
+  // The candump log's writer (canlog.cpp): the log ring's consumer while open. Last, so that its
+  // thread ends before the ring it drains goes.
+  CanLog canlog{[this](Frame& f) {
+                  std::lock_guard<std::mutex> g(mail.log_mu);
+                  return mail.log.pop(f);
+                },
+                [this] { return mail.log_lost.load(std::memory_order_relaxed); }};
 
   // ---- the period (core.cpp) ----
   void read(int64_t now, int64_t sync_ns);

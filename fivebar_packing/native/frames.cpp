@@ -31,7 +31,10 @@ void Core::Impl::count(const Frame& f) {
 }
 
 void Core::Impl::to_log(const Frame& f) {
-  if (!mail.log.push(f)) ++snap.log_dropped;
+  if (!mail.log.push(f)) {
+    ++snap.log_dropped;
+    mail.log_lost.fetch_add(1, std::memory_order_relaxed);
+  }
 }
 
 void Core::Impl::to_python(const Frame& f) {

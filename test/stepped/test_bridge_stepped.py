@@ -173,7 +173,7 @@ def read_log(path: str) -> list[Frame]:
 
 def read_log_unclosed(b: CanBridge) -> list[Frame]:
     """The log so far of a bridge still open (its writer flushed)."""
-    b._log._writer.file.flush()
+    b._drain_log()  # the native candump writer writes out at each drain
     return read_log(b.cfg.can_log_file)
 
 
