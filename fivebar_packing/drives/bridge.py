@@ -310,8 +310,10 @@ class CanBridge:
                 self._log = open_frame_log(self.core, cfg.can_log_file, self.wall_offset, cfg.channel,
                                            LOG_DRAIN_S if threaded else 0.0)
             except OSError as exc:
-                raise BringUpError(f'bring-up failed: can_log_file {cfg.can_log_file!r}: '
-                                   f'{exc.strerror or exc}') from exc
+                detail = exc.strerror or str(exc)
+                if exc.filename and str(exc.filename) != cfg.can_log_file:  # its folder
+                    detail += f' ({exc.filename})'
+                raise BringUpError(f'bring-up failed: can_log_file {cfg.can_log_file!r}: {detail}') from exc
             except ValueError as exc:  # a format python-can does not write, a channel no log line can carry
                 raise BringUpError(f'bring-up failed: can_log_file {cfg.can_log_file!r}: {exc}') from exc
             if threaded and not self._log.native:

@@ -144,7 +144,7 @@ void CanLog::run(double drain_s) {
 
 int CanLog::flush() {
   std::lock_guard<std::mutex> g(mu_);
-  if (fd_ < 0) return error_;
+  if (fd_ < 0) return 0;  // none open (a closed one reported its error at close)
   drain();
   write_out();
   return error_;
