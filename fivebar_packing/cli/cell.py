@@ -10,9 +10,11 @@ motor-rate paths would share one GIL with every executor callback, so each node 
 process (the CAN bridge's cycle is a native thread inside its node that never takes the GIL),
 and packing_cell starts, watches and stops them (docs/architecture.md).
 
-synthesis_node comes first, alone: trajectory_node and can_bridge_node start once its start-up
-crank profile (latched) has arrived. Their motor-rate threads would otherwise compete with its
-start-up work, and with several cells on one machine it never finished (issue 20).
+synthesis_node comes first, alone: can_bridge_node starts once its start-up crank profile
+(latched) has arrived, trajectory_node once the bridge is active. The motor-rate threads would
+otherwise compete with the start-up work, and with several cells on one machine it never
+finished (issue 20); and trajectory_node, which cycles as soon as it has the profile, would
+place packages before any drive followed, then start again from P when they did.
 
 `--namespace NAME` runs the cell under /NAME (default /fivebar, or `-r __ns:=` in --ros-args);
 the page and the recorder watch that one. Each cell keeps its logs (the nodes', the CAN log) and
@@ -71,7 +73,6 @@ from .monitor import CellMonitor, StatusView
 
 NODES = ('synthesis_node', 'trajectory_node', 'can_bridge_node')
 FIRST = ('synthesis_node', 'recorder')  # started at once; the recorder so that it has the profile too
-MOTION = ('trajectory_node', 'can_bridge_node')  # started once the crank profile is there
 STOP_ORDER = ('trajectory_node', 'can_bridge_node', 'synthesis_node', 'recorder')
 
 # Run in a child before it execs the node: SIGINT when packing_cell dies (Linux prctl
@@ -457,6 +458,7 @@ def main(argv: list[str] | None = None) -> int:
           f'{state_dir}), parameters {params_file}', flush=True)
     t_start = time.monotonic()
     motion = False  # trajectory_node and can_bridge_node started
+    bridge_started = False  # can_bridge_node started (first: trajectory_node waits for its drives)
     full_since: float | None = None
     recorder_code: int | None = None
     try:
@@ -477,15 +479,25 @@ def main(argv: list[str] | None = None) -> int:
                     code = 1
                     break
                 if not motion:
-                    if monitor.heard('crank_profile'):
-                        cell.start(MOTION)
-                        motion = True
+                    if not bridge_started and monitor.heard('crank_profile'):
+                        cell.start(('can_bridge_node',))
+                        bridge_started = True
                         print(f'packing_cell: crank profile received after {time.monotonic() - t_start:.1f} s; '
-                              f'trajectory_node and can_bridge_node started', flush=True)
+                              f'can_bridge_node started', flush=True)
                         t_start = time.monotonic()  # the cycling deadline counts from here
+                    # trajectory_node once the drives are enabled (or their bring-up failed: the
+                    # cell then says why as before). Started earlier it would cycle on its own
+                    # (auto_start) while nobody follows, and start again from P when the bridge
+                    # comes: places counted that no drive made.
+                    if bridge_started and ('activate' in lifecycle.done or lifecycle.failed):
+                        cell.start(('trajectory_node',))
+                        motion = True
+                        print(f'packing_cell: trajectory_node started after {time.monotonic() - t_start:.1f} s',
+                              flush=True)
                     elif time.monotonic() - t_start > args.start_timeout_s:
-                        print(f'packing_cell: no crank profile from synthesis_node after {args.start_timeout_s} s; '
-                              f'see {log_dir}', file=sys.stderr)
+                        what = ('can_bridge_node not active' if bridge_started else
+                                'no crank profile from synthesis_node')
+                        print(f'packing_cell: {what} after {args.start_timeout_s} s; see {log_dir}', file=sys.stderr)
                         code = 1
                         break
                 if recorder_code is None and (recorder_code := cell.recorder_exited()) is not None:

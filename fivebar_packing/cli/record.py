@@ -48,7 +48,7 @@ from ..record.recording import BRIDGE_STATE, SETPOINTS, TOPICS, Recording, full_
 from ..record.ring import FaultRing
 from ..record.writer import COMPRESSION, Message, RecordingExistsError, RecordingFullError, RotatingWriter, repair
 from ..ros.names import cell_namespace
-from ..ros.spin import PolledTaker, spin_once
+from ..ros.spin import PolledTakers, spin_once
 from ..ros.transport import this_host_only
 
 DISCOVERY_PERIOD_S = 0.2
@@ -87,8 +87,8 @@ class Recorder(Node):
                  setpoints_hz: float | None = None):
         super().__init__('fivebar_record', context=context)
         self.ns, self.out = ns, out
-        self.setpoints_hz = setpoints_hz  # decimated: the stream taken newest-only (twice this rate)
-        self._takers: list[PolledTaker] = []
+        self.setpoints_hz = setpoints_hz  # decimated to this rate by Recording
+        self._takers = PolledTakers(self, TAKE_HZ)
         self.pending = {full_name(ns, t): (t, ty) for t, ty in topics}
         self.subscribed: list[str] = []
         self._bridge_state = ''
@@ -104,17 +104,12 @@ class Recorder(Node):
             offers = [i.qos_profile for i in infos]
             hashes = {str(i.topic_type_hash) for i in infos if i.topic_type_hash.version >= 0}
             self.out.put(('topic', name, type_name, [qos_offer(o) for o in offers], min(hashes) if hashes else ''))
-            if rel == SETPOINTS and self.setpoints_hz:
-                # not a callback per 500 Hz message (a third of a core): the newest, taken twice per slot
-                # of the decimation (Recording keeps one per slot, so the timer's jitter loses none)
-                self._takers.append(PolledTaker(self, _type_of(type_name), name, 2 * self.setpoints_hz,
-                                                self._taker(name, False)))
-            else:
-                # every message, in order, but taken in batches by a timer: a callback each
-                # (joint_states at 125 Hz) kept this process's executor waking 150 times a second
-                self._takers.append(PolledTaker(self, _type_of(type_name), name, TAKE_HZ,
-                                                self._taker(name, rel == BRIDGE_STATE),
-                                                qos=request_qos(offers, rel), newest_only=False))
+            # Every message, in order, taken in batches by the one timer of all topics: a callback
+            # each (joint_states at 125 Hz, the stream at 500 Hz) kept this process's executor
+            # waking hundreds of times a second. The decimated stream too: Recording keeps one per
+            # slot by the messages' reception times, whenever they are taken.
+            self._takers.add(_type_of(type_name), name, self._taker(name, rel == BRIDGE_STATE),
+                             qos=request_qos(offers, rel), newest_only=False)
             self.subscribed.append(name)
 
     def _taker(self, name: str, bridge_state: bool) -> Any:

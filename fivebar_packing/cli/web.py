@@ -40,7 +40,7 @@ from trajectory_msgs.msg import JointTrajectory
 from ..ros.cdr import cdr_to_trajectory, peek_stamp
 from ..ros.messages import MessageError, msg_to_profile, stamp_seconds
 from ..ros.names import cell_namespace
-from ..ros.spin import PolledTaker, spin_once
+from ..ros.spin import PolledTakers, spin_once
 from ..ros.transport import this_host_only
 from ..web.access import Access, TokenError, load_token, parse_http
 from ..web.server import COMMANDS, Answer, PageServer, serve
@@ -66,7 +66,7 @@ class RosSide:
         rclpy.init(args=['fivebar_web'], context=self.ctx, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('fivebar_web', context=self.ctx)
         self.monitor = CellMonitor(self.node, self.ns, watch_stream=False, on_message=self._on_message)
-        self._fast: list[Any] = []  # the stream and joint_states: only while a page watches
+        self._fast: PolledTakers | None = None  # the stream and joint_states: only while a page watches
         self.watched_until = 0.0  # monotonic s; set by the server's thread (one float: atomic)
         self.clients = {name: self.node.create_client(Trigger, f'{self.ns}/{srv}') for name, srv in COMMANDS.items()}
         self._requests: queue.SimpleQueue[tuple[str, asyncio.AbstractEventLoop, asyncio.Future[Answer]]] = \
@@ -156,16 +156,14 @@ class RosSide:
         want = time.monotonic() < self.watched_until
         if want and not self._fast:
             # the stream at the plots' sample rate, newest only: not a callback per 500 Hz message
-            # and joint_states (125 Hz) the same way: the plots pair each setpoint with feedback
-            self._fast = [
-                PolledTaker(self.node, JointTrajectory, f'{self.ns}/joint_trajectory', SETPOINT_SAMPLES_HZ,
-                            self._on_stream),
-                PolledTaker(self.node, JointState, f'{self.ns}/joint_states', SETPOINT_SAMPLES_HZ,
-                            lambda msg, _: self._on_joints(msg), raw=False)]
+            # and joint_states (125 Hz) the same way, by the same timer: the plots pair each
+            # setpoint with feedback
+            self._fast = PolledTakers(self.node, SETPOINT_SAMPLES_HZ)
+            self._fast.add(JointTrajectory, f'{self.ns}/joint_trajectory', self._on_stream)
+            self._fast.add(JointState, f'{self.ns}/joint_states', lambda msg, _: self._on_joints(msg), raw=False)
         elif not want and self._fast:
-            for taker in self._fast:
-                taker.destroy()
-            self._fast = []
+            self._fast.destroy()
+            self._fast = None
 
     def _spin(self) -> None:
         while not self._stop.is_set() and rclpy.ok(context=self.ctx):

@@ -107,25 +107,23 @@ NEWEST_ONLY = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=R
 
 
 class PolledTaker:
-    """A topic taken by a timer at `rate_hz` rather than by an executor callback per message: a
-    callback costs a Python process a wait-set rebuild and a dispatch (about a third of a core for
-    the 500 Hz stream); here DDS queues the messages (in C++) and Python wakes rate_hz times a
-    second. newest_only: only the newest of each wake goes to on_message (a view, a decimated
-    recording; qos NEWEST_ONLY then fits); else every message queued, in order (a recording:
-    give the qos a depth for rate_hz's batches). on_message(data, info) as a raw subscription's
-    callback gets them (raw=False: the message)."""
+    """A topic taken by a thread of the node, not by an executor callback per message (a
+    callback costs a Python process a wait-set rebuild and a dispatch: about a third of a core
+    for the 500 Hz stream): DDS queues the messages (in C++) and take() empties the queue.
+    newest_only: only the newest goes to on_message (a view; qos NEWEST_ONLY then fits); else
+    every message queued, in order (a recording: give the qos a depth for a take's batch).
+    on_message(data, info) as a raw subscription's callback gets them (raw=False: the message).
+    PolledTakers calls take() for several topics from one timer."""
 
-    def __init__(self, node: Node, msg_type: Any, topic: str, rate_hz: float,
-                 on_message: Callable[[Any, dict[str, Any]], None], raw: bool = True,
-                 qos: QoSProfile = NEWEST_ONLY, newest_only: bool = True):
+    def __init__(self, node: Node, msg_type: Any, topic: str, on_message: Callable[[Any, dict[str, Any]], None],
+                 raw: bool = True, qos: QoSProfile = NEWEST_ONLY, newest_only: bool = True):
         self.node, self.msg_type, self.raw, self.on_message = node, msg_type, raw, on_message
         self.newest_only = newest_only
         self.sub = node.create_subscription(msg_type, topic, lambda *_: None, qos,
                                             callback_group=PolledCallbackGroup(), raw=raw)
-        self.timer = node.create_timer(1.0 / rate_hz, self.take)
 
     def take(self) -> None:
-        """What has come since the last take (the timer calls this)."""
+        """What has come since the last take."""
         newest = None
         while (taken := self.sub.handle.take_message(self.msg_type, self.raw)) is not None:
             if self.newest_only:
@@ -136,6 +134,30 @@ class PolledTaker:
             self.on_message(newest[0], newest[1])
 
     def destroy(self) -> None:
-        self.node.destroy_timer(self.timer)
         self.node.destroy_subscription(self.sub)
 
+
+class PolledTakers:
+    """PolledTaker topics all taken by one timer at rate_hz: the executor wakes rate_hz times a
+    second for all of them (each wake rebuilds the wait set in Python, some 0.5 ms here)."""
+
+    def __init__(self, node: Node, rate_hz: float):
+        self.node = node
+        self.takers: list[PolledTaker] = []
+        self.timer = node.create_timer(1.0 / rate_hz, self.take)
+
+    def add(self, msg_type: Any, topic: str, on_message: Callable[[Any, dict[str, Any]], None], raw: bool = True,
+            qos: QoSProfile = NEWEST_ONLY, newest_only: bool = True) -> PolledTaker:
+        taker = PolledTaker(self.node, msg_type, topic, on_message, raw, qos, newest_only)
+        self.takers.append(taker)
+        return taker
+
+    def take(self) -> None:
+        for taker in self.takers:
+            taker.take()
+
+    def destroy(self) -> None:
+        self.node.destroy_timer(self.timer)
+        for taker in self.takers:
+            taker.destroy()
+        self.takers = []

@@ -158,11 +158,18 @@ def test_recording_of_three_cycles_reads_back_and_survives_sigkill_and_a_full_di
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                               preexec_fn=_limit_file_size)
     try:
-        # the victim: killed once it has flushed some seconds of joint states
+        # the victim: killed once it has flushed some seconds of joint states. Its first flush
+        # with the latched topics is over 60 kB (the crank profile), and packing_cell starts the
+        # bridge only once the profile is out: so 30 kB more after that (joint states, 125 Hz)
+        def size() -> int:
+            return killed.stat().st_size if killed.exists() else 0
         end = time.monotonic() + 180
-        while time.monotonic() < end and not (killed.exists() and killed.stat().st_size > 60_000):
+        while time.monotonic() < end and size() <= 60_000:
             time.sleep(0.2)
-        assert killed.exists() and killed.stat().st_size > 60_000, _logs(tmp_path, cell_out.read_text())
+        first = size()
+        while time.monotonic() < end and size() <= first + 30_000:
+            time.sleep(0.2)
+        assert size() > first + 30_000, _logs(tmp_path, cell_out.read_text())
         time.sleep(2.5)
         t_kill = time.time_ns()
         victim.send_signal(signal.SIGKILL)
