@@ -40,11 +40,13 @@ import can
 import canopen
 import numpy as np
 
+from ..config import shipped_config
 from ..realtime import realtime_priority
 from .corebus import CoreBus, FrameLog
 from .driver import Driver, SteppedClock, SteppedDriver, ThreadedDriver
 from .native import mc
 from .setpoints import JointCalibration, JointLimits, SetpointWindow, interpolation_period
+from .sim_load import LoadTable, cell_load_table, sim_load_doc
 from .sim_od import od_entries
 
 MODE_CSP = 8  # 0x6060 modes of operation: cyclic synchronous position
@@ -74,10 +76,31 @@ class BringUpError(RuntimeError):
 
 @dataclass(frozen=True)
 class SimSpec:
-    """Simulated drives on the core's in-process bus, in place of SocketCAN."""
+    """Simulated drives on the core's in-process bus, in place of SocketCAN. load: the linkage's
+    dynamics and the servo's peak curve (sim_load.py); the drives' torque is held at the curve,
+    so a too-fast profile lags into a following-error fault. None: the lag alone."""
 
     lag_s: float = 0.004
     initial_rad: tuple[float, float] = (0.0, 0.0)
+    load: LoadTable | None = None
+
+
+def sim_spec(lag_s: float = 0.004, load_file: str = '', servo_file: str = '') -> SimSpec:
+    """A SimSpec with the load of a mechanism file (sim_load.mechanism_file: YAML with a mechanism
+    section or a synthesis state.json; a bare name is a shipped config file) under servo_file
+    (config/servo.yaml when ''); load_file '': no load model. ValueError names a bad file."""
+    return SimSpec(lag_s=lag_s, load=cell_load_table(_config_path(load_file), _config_path(servo_file) or None)
+                   if load_file else None)
+
+
+def _config_path(name: str) -> str:
+    """name itself when it is a file (or ''), else the shipped config file of that name."""
+    if not name or Path(name).is_file() or Path(name).is_absolute():
+        return name
+    try:
+        return str(shipped_config(name))
+    except FileNotFoundError as exc:
+        raise ValueError(f'{name}: no such file here, and {exc}') from None
 
 
 @dataclass(frozen=True)
@@ -136,9 +159,10 @@ class BridgeConfig:
 def sim_bus(cfg: BridgeConfig, sim: SimSpec, node_ids: tuple[int, ...] | None = None) -> Any:
     """The simulated drives of `cfg`'s joints (or only those with `node_ids`) on the core's bus."""
     od = od_entries(cfg.eds)
-    return mc.SimBus([dict(node_id=j.node_id, lag_s=sim.lag_s, initial_counts=j.to_counts(q0), od=od)
-                      for j, q0 in zip(cfg.joints, sim.initial_rad, strict=True)
-                      if node_ids is None or j.node_id in node_ids])
+    drives = [dict(node_id=j.node_id, lag_s=sim.lag_s, initial_counts=j.to_counts(q0), od=od)
+              for j, q0 in zip(cfg.joints, sim.initial_rad, strict=True) if node_ids is None or j.node_id in node_ids]
+    both = len(drives) == len(cfg.joints)  # the load couples both cranks: none on a partial bus
+    return mc.SimBus(drives, sim_load_doc(sim.load, cfg.joints) if sim.load is not None and both else None)
 
 
 def core_config(cfg: BridgeConfig, wall_offset_s: float) -> Any:

@@ -14,6 +14,7 @@ using fivebar::OdEntry;
 using fivebar::SimBus;
 using fivebar::SimDrive;
 using fivebar::SimDriveConfig;
+using fivebar::SimLoadConfig;
 
 namespace {
 
@@ -57,14 +58,44 @@ SimDriveConfig parse_drive(const py::dict& d) {
   return c;
 }
 
+// The load model (drives/sim_load.py sim_load_doc): node_ids, counts_per_rad, zero_offset (two
+// each, crank AB then FE), n, values (11 n n), curve_rad_s, curve_nm.
+SimLoadConfig parse_load(const py::dict& d) {
+  SimLoadConfig c;
+  for (const char* k : {"node_ids", "counts_per_rad", "zero_offset", "n", "values", "curve_rad_s", "curve_nm"})
+    if (!d.contains(k)) throw py::key_error(std::string("a load model needs '") + k + "'");
+  const auto ids = d["node_ids"].cast<std::vector<int>>();
+  const auto cpr = d["counts_per_rad"].cast<std::vector<double>>();
+  const auto zero = d["zero_offset"].cast<std::vector<int64_t>>();
+  if (ids.size() != 2 || cpr.size() != 2 || zero.size() != 2)
+    throw py::value_error("a load model's node_ids, counts_per_rad and zero_offset have two entries each");
+  for (int k = 0; k < 2; ++k) {
+    c.node_id[k] = ids[static_cast<size_t>(k)];
+    c.counts_per_rad[k] = cpr[static_cast<size_t>(k)];
+    c.zero_offset[k] = zero[static_cast<size_t>(k)];
+  }
+  c.n = d["n"].cast<int>();
+  if (c.n < 2) throw py::value_error("a load model's n must be 2 or more, got " + std::to_string(c.n));
+  c.values = d["values"].cast<std::vector<double>>();
+  c.curve_speed = d["curve_rad_s"].cast<std::vector<double>>();
+  c.curve_torque = d["curve_nm"].cast<std::vector<double>>();
+  return c;
+}
+
 template <class Cls>
 void def_bus(Cls& cls) {
-  cls.def(py::init([](const py::list& drives) {
+  cls.def(py::init([](const py::list& drives, const py::object& load) {
             std::vector<SimDriveConfig> cfgs;
             for (const py::handle& h : drives) cfgs.push_back(parse_drive(h.cast<py::dict>()));
-            return new SimBus(cfgs);
+            const SimLoadConfig lc = load.is_none() ? SimLoadConfig{} : parse_load(load.cast<py::dict>());
+            try {
+              return new SimBus(cfgs, lc);
+            } catch (const std::invalid_argument& exc) {
+              throw py::value_error(exc.what());
+            }
           }),
-          py::arg("drives"))
+          py::arg("drives"), py::arg("load") = py::none(),
+          "drives: a dict per drive; load: the two cranks' load model (drives/sim_load.py), None: none")
       .def("advance", &SimBus::advance, py::arg("t_ns"), py::call_guard<py::gil_scoped_release>(),
            "Heartbeats, heartbeat consumers and delayed TPDOs up to t_ns; frames from now on are stamped t_ns.")
       .def(
@@ -131,7 +162,11 @@ void bind_sim(py::module_& m) {
       .def_property_readonly("velocity_counts", &SimDrive::velocity_counts)
       .def_property_readonly("statusword", &SimDrive::statusword)
       .def_property_readonly("nmt_state", &SimDrive::nmt_state)
-      .def_property_readonly("syncs", &SimDrive::syncs);
+      .def_property_readonly("syncs", &SimDrive::syncs)
+      .def_property_readonly("torque_limited_syncs", &SimDrive::torque_limited_syncs,
+                             "SYNCs at which the load model held this drive's torque at the peak curve")
+      .def_property_readonly("peak_torque_use", &SimDrive::peak_torque_use,
+                             "the largest |torque| / peak curve its lag asked for while following (load model)");
 
   // SimBus is a Bus (registered by bind_core, which module.cpp calls first): the core runs on it.
   py::class_<SimBus, fivebar::Bus> cls(m, "SimBus",

@@ -170,6 +170,10 @@ struct SimDrive::Impl {
   double ferr_since = 0.0;
   double t = 0.0;  // simulated time, s (the interpolation period per SYNC)
   uint64_t n_syncs = 0;
+  bool imposed = false;  // the bus's torque limit for the next SYNC (load model)
+  double imposed_acc = 0.0;
+  uint64_t n_limited = 0;
+  double peak_use = 0.0;
 
   // configuration read at NMT start
   Pdo rpdo[2], tpdo[2];
@@ -199,6 +203,8 @@ struct SimDrive::Impl {
   std::atomic<uint16_t> out_sw{0};
   std::atomic<int> out_nmt{0};
   std::atomic<uint64_t> out_syncs{0};
+  std::atomic<uint64_t> out_limited{0};
+  std::atomic<double> out_use{0.0};
 
   uint16_t statusword() const {
     uint16_t sw = sm.statusword();
@@ -212,6 +218,8 @@ struct SimDrive::Impl {
     out_sw.store(statusword(), std::memory_order_relaxed);
     out_nmt.store(nmt, std::memory_order_relaxed);
     out_syncs.store(n_syncs, std::memory_order_relaxed);
+    out_limited.store(n_limited, std::memory_order_relaxed);
+    out_use.store(peak_use, std::memory_order_relaxed);
   }
 
   void emcy(uint16_t code, uint8_t reg, int64_t t_ns, std::vector<Frame>& out) {
@@ -409,16 +417,33 @@ struct SimDrive::Impl {
     if (t - ferr_since >= ferr_timeout) raise(EMCY_FOLLOWING_ERROR, true, t_ns, out);
   }
 
+  bool follows_csp() const { return nmt == 5 && sm.follows_target() && mode_op == MODE_CSP && has_target; }
+
+  double csp_goal() const { return pos + static_cast<double>(wrap32(target - round_i(pos))); }
+
+  // The first-order lag's next position towards the goal.
+  double lag_step(double goal) const {
+    const double lag = inj_lag.load(std::memory_order_relaxed);
+    const double gain = lag > 0 ? 1.0 - std::exp(-dt / lag) : 1.0;
+    return pos + (goal - pos) * gain;
+  }
+
   void on_sync(int64_t t_ns, std::vector<Frame>& out) {
     ++n_syncs;
     t += dt;
     const double prev = pos;
+    const bool limited = imposed;
+    imposed = false;
     if (sm.follows_target() && mode_op == MODE_CSP && has_target) {
-      const double goal = pos + static_cast<double>(wrap32(target - round_i(pos)));
-      const double lag = inj_lag.load(std::memory_order_relaxed);
-      const double gain = lag > 0 ? 1.0 - std::exp(-dt / lag) : 1.0;
-      pos += (goal - pos) * gain;
-      vel = (pos - prev) / dt;
+      const double goal = csp_goal();
+      if (limited) {  // the torque the lag asks for is past the curve: the load's acceleration
+        vel += imposed_acc * dt;
+        pos += vel * dt;
+        ++n_limited;
+      } else {
+        pos = lag_step(goal);
+        vel = (pos - prev) / dt;
+      }
       ferr = goal - pos;
       check_following_error(t_ns, out);
     } else if (sm.braking()) {
@@ -543,6 +568,25 @@ SimDrive::~SimDrive() = default;
 void SimDrive::on_frame(const Frame& f, int64_t t_ns, std::vector<Frame>& out) { impl_->on_frame(f, t_ns, out); }
 void SimDrive::advance(int64_t t_ns, std::vector<Frame>& out) { impl_->advance(t_ns, out); }
 
+bool SimDrive::csp_demand(double& pos, double& vel, double& acc) const {
+  const Impl& d = *impl_;
+  if (!d.follows_csp()) return false;
+  const double next = d.lag_step(d.csp_goal());
+  pos = d.pos;
+  vel = d.vel;
+  acc = ((next - d.pos) / d.dt - d.vel) / d.dt;
+  return true;
+}
+
+void SimDrive::impose_acceleration(double acc) {
+  impl_->imposed = std::isfinite(acc);
+  impl_->imposed_acc = acc;
+}
+
+void SimDrive::note_torque_use(double use) {
+  if (std::isfinite(use)) impl_->peak_use = std::max(impl_->peak_use, use);
+}
+
 void SimDrive::set_fault(bool on, bool emcy) { impl_->faults.push(FaultCmd{on, emcy}); }
 void SimDrive::drop_heartbeat(bool on) { impl_->inj_drop_hb.store(on); }
 void SimDrive::set_lag(double seconds) { impl_->inj_lag.store(std::isfinite(seconds) ? std::max(1e-4, seconds) : 1e-4); }
@@ -556,5 +600,7 @@ double SimDrive::velocity_counts() const { return impl_->out_vel.load(std::memor
 uint16_t SimDrive::statusword() const { return impl_->out_sw.load(std::memory_order_relaxed); }
 int SimDrive::nmt_state() const { return impl_->out_nmt.load(std::memory_order_relaxed); }
 uint64_t SimDrive::syncs() const { return impl_->out_syncs.load(std::memory_order_relaxed); }
+uint64_t SimDrive::torque_limited_syncs() const { return impl_->out_limited.load(std::memory_order_relaxed); }
+double SimDrive::peak_torque_use() const { return impl_->out_use.load(std::memory_order_relaxed); }
 
 }  // namespace fivebar

@@ -7,6 +7,12 @@
 // faults the drive (EMCY 0x8611); the heartbeat consumer (0x1016) losing the master's heartbeat
 // acts per 0x6007 (3: quick stop) with EMCY 0x8130.
 //
+// With a load model (SimLoadConfig, drives/sim_load.py) the bus couples two drives through the
+// linkage's dynamics, tau = M(q) qdd + h(q, qd) + G(q) from a periodic table over both crank
+// angles: at each SYNC, where the acceleration a following drive's lag asks for needs more torque
+// than the peak curve gives at its speed, the torque is held at the curve and the accelerations
+// follow from the dynamics. Without one the drives follow their lag alone, as before.
+//
 // Threads: advance/recv/send are called by the core's thread. The injections and the read-outs
 // are called from Python threads: they are atomics, taken at the next advance or frame.
 #pragma once
@@ -39,11 +45,25 @@ struct SimDriveConfig {
   std::vector<OdEntry> od;
 };
 
+// The two cranks' load (drives/sim_load.py): entries per grid point in the order M11, M12, M22,
+// c1 (w1^2, w1 w5, w5^2), c5 (the same), G1, G5; values[(e * n + i1) * n + i5] at theta1 = i1 h,
+// theta5 = i5 h, h = 2 pi / n. Units rad, s, N m, kg m^2. n = 0: no load model.
+struct SimLoadConfig {
+  static constexpr int kEntries = 11;
+  int node_id[2] = {0, 0};
+  double counts_per_rad[2] = {1.0, 1.0};  // crank angle = (counts - zero_offset) / counts_per_rad
+  int64_t zero_offset[2] = {0, 0};
+  int n = 0;
+  std::vector<double> values;
+  std::vector<double> curve_speed;   // peak torque curve at the crank: rad/s, rising from 0 ...
+  std::vector<double> curve_torque;  // ... N m; 0 beyond the last speed
+};
+
 class SimDrive;
 
 class SimBus : public Bus {
  public:
-  explicit SimBus(const std::vector<SimDriveConfig>& drives);
+  explicit SimBus(const std::vector<SimDriveConfig>& drives, const SimLoadConfig& load = SimLoadConfig{});
   ~SimBus() override;
 
   void advance(int64_t t_ns) override;  // heartbeats, heartbeat consumer, delayed TPDOs
@@ -71,6 +91,12 @@ class SimDrive {
   // ---- called by SimBus on the core's thread ----
   void on_frame(const Frame& f, int64_t t_ns, std::vector<Frame>& out);  // out: frames it answers with
   void advance(int64_t t_ns, std::vector<Frame>& out);
+  // The motion the next SYNC would make when following in CSP (counts, counts/s, counts/s^2 of
+  // the lag's demand); false when the drive would not follow its target at that SYNC.
+  bool csp_demand(double& pos, double& vel, double& acc) const;
+  // The acceleration (counts/s^2) of the next SYNC in place of the lag's: the torque limit.
+  void impose_acceleration(double acc);
+  void note_torque_use(double use);  // |torque| / peak curve the lag asked for (peak_torque_use)
 
   // ---- injections (any thread; act at the next frame or advance) ----
   void set_fault(bool on, bool emcy = true);  // raise (EMCY 0x1000 and fault bit; emcy=false: the bit alone) or clear
@@ -87,6 +113,8 @@ class SimDrive {
   uint16_t statusword() const;
   int nmt_state() const;             // 0 boot-up, 4 stopped, 5 operational, 127 pre-operational
   uint64_t syncs() const;
+  uint64_t torque_limited_syncs() const;  // SYNCs at which the load model held the torque at the curve
+  double peak_torque_use() const;     // the largest |torque| / peak curve asked for while following
 
  private:
   struct Impl;
