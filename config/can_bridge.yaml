@@ -38,4 +38,6 @@
     eds_file: ""              # "" = config/hybrid_servo.eds
     joint_states_rate_hz: 125  # a margin over 100 Hz
     sim_lag_s: 0.004          # simulated drives' first-order following lag
+    sim_load_file: paper_mechanism.yaml  # the simulated drives feel this mechanism's load under
+                              # config/servo.yaml (torque held at the peak curve); "" = the lag alone
     starve_grace_s: 0.04      # past the look-ahead, carry on at the last velocity this long, then quick stop

@@ -61,7 +61,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from .._motor_core import Snapshot
 from ..config import shipped_config
-from ..drives.bridge import BridgeConfig, BridgeState, BringUpError, CanBridge, SimSpec
+from ..drives.bridge import BridgeConfig, BridgeState, BringUpError, CanBridge, sim_spec
 from ..drives.setpoints import JointCalibration, JointLimits, SetpointError
 from ..motion.trajectory import JOINTS
 from ..realtime import realtime_priority
@@ -127,6 +127,9 @@ class CanBridgeNode(LifecycleNode):
                       'joint_states rate, Hz (125: a margin over the 100 Hz a monitor may rely on)', read_only=True)
         prm.float_param(self, 'sim_lag_s', 0.004, 0.0, 0.5, 'simulated drives: first-order following lag, s',
                         read_only=True)
+        prm.str_param(self, 'sim_load_file', '', 'simulated drives: the load of this mechanism file (a shipped '
+                      'config name, a path, or a state.json) under config/servo.yaml; "" = the lag alone',
+                      read_only=True)
         prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
         prm.bool_param(self, 'autostart', True, 'configure and activate at start; false: a lifecycle manager does '
                        '(packing_cell, the launch file)', read_only=True)
@@ -141,7 +144,8 @@ class CanBridgeNode(LifecycleNode):
         self.refused = 0  # refused here (message checks, second publishers); the core counts its own
         self.last_refusal = ''
         self.simulate = bool(self.get_parameter('simulate').value)
-        sim = SimSpec(lag_s=self.get_parameter('sim_lag_s').value) if self.simulate else None
+        sim = sim_spec(self.get_parameter('sim_lag_s').value,
+                       self.get_parameter('sim_load_file').value) if self.simulate else None
         self._feedback_period = 1.0 / self.get_parameter('joint_states_rate_hz').value
         self._last_feedback_time = 0.0
         self.stream_count = 0  # setpoint messages taken (diagnostics: the stream rate)

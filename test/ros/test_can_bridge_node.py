@@ -95,6 +95,14 @@ def test_parameters_that_do_not_fit_stop_the_start_with_the_reason(harness, requ
         _bridge(harness, request, motor_rate_hz=50, watchdog_s=0.02)
 
 
+def test_sim_load_file_gives_the_simulated_drives_the_load_and_a_bad_one_stops_the_start(harness, request):
+    """(The node's default '' is the lag alone: every other test here.)"""
+    spec = _bridge(harness, request, sim_load_file='paper_mechanism.yaml').bridge.sim_spec
+    assert spec.load is not None and spec.load.name.startswith('Yaskawa')
+    with pytest.raises(ValueError, match=r'no_such_mechanism\.yaml'):
+        _bridge(harness, request, sim_load_file='no_such_mechanism.yaml')
+
+
 def test_bring_up_fault_and_recover_over_ros(harness, request):
     node = _bridge(harness, request)
     states = _states(harness)
