@@ -7,13 +7,18 @@ The path is cut at P, M and N, where the cranks must stand still for the suction
 stretch is retimed from rest to rest; the dwells go back in between.
 
 toppra's time law s(t) has a piecewise-constant path acceleration, so the joint acceleration
-steps. The jerk limit is met by smoothing the time law, not by measuring those steps: s(t) is
-replaced by its moving average over a window w, s_w(t) = (1/w) int_{t-w}^t s(u) du. Its
-acceleration is continuous with third derivative (s''(t) - s''(t - w)) / w, so the joint jerk
-q_s s_w''' + 3 q_ss s_w' s_w'' + q_sss s_w'^3 is bounded and evaluated in closed form, and w is
-the shortest window that meets the jerk limit. The stretch lasts w longer; speeds and
-accelerations are averages of toppra's, so they stay within its limits up to the path's curvature
-over the window, which the checks below catch.
+steps. The jerk limit is met by smoothing, not by measuring those steps: each crank's motion q(t)
+under toppra's law is replaced by its moving average over a window w,
+q_w(t) = (1/w) int_{t-w}^t q(u) du, whose velocity, acceleration and jerk are exact differences,
+(q(t) - q(t-w)) / w, (q'(t) - q'(t-w)) / w and (q''(t) - q''(t-w)) / w. So speeds and
+accelerations are averages of toppra's and never pass its limits (an average of values within a
+bound is within it), the jerk is read in closed form, every term of it, and w is the shortest
+window that meets the jerk limit: the stretch lasts w (about a step of acceleration over the
+jerk limit, 10-20 ms) longer. Smoothing the time law s(t) instead, as before, lifted the
+acceleration where toppra balances q_s s'' against q_ss s'^2 on a curve, and the path-speed caps
+that answered it cost 7-12 % of the cycle. The price here: between the stops the averaged
+configuration leaves the path by at most about w^2 |q''| / 24 (under 1e-3 rad); at the stops,
+at rest, it is exact.
 """
 
 from __future__ import annotations
@@ -32,12 +37,15 @@ from .servo import DriveModel
 from .trajectory import CycleEvent, CycleProfile, LimitError, ServoLimits
 
 logging.getLogger('toppra').setLevel(logging.WARNING)
-SAFETY = 0.98
+# toppra meets its constraints at its grid points; between them its speed can pass them by a
+# fraction of a per cent. The closed-form check catches the rest.
+SAFETY = 0.995
 # toppra's grid per stretch, and the time step at which a retimed stretch is checked (s).
 GRID_POINTS = 400
 CHECK_DT = 5e-4
-# Shares of the jerk limit left to the path's curves (the rest to the time law's smoothing).
-JERK_SHARES = (0.5, 0.8)
+# Shares of the jerk limit at which the path's own curves (q_sss s'^3) cap the path speed before
+# toppra runs: the window then meets the whole jerk, every term, and rounds cap what is left.
+JERK_SHARES = (0.95,)
 FALLBACK_SCALES = (0.9, 0.75, 0.5)
 
 
@@ -149,15 +157,6 @@ class TimeLaw:
         integ = integ + np.where(t > T, (t - T) * self.s[-1], 0.0)
         return s, np.where(inside, sd, 0.0), np.where(inside, u, 0.0), np.where(t > 0, integ, 0.0)
 
-    def smoothed(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
-        """s_w and its first three derivatives at times t (0 .. duration)."""
-        if self.window == 0.0:
-            s, sd, sdd, _ = self.raw(t)
-            return s, sd, sdd, np.zeros_like(t)
-        w = self.window
-        a, b = self.raw(t), self.raw(t - w)
-        return (a[3] - b[3]) / w, (a[0] - b[0]) / w, (a[1] - b[1]) / w, (a[2] - b[2]) / w
-
     def check_times(self) -> np.ndarray:
         """A grid fine enough to see every peak: a uniform step plus either side of every point
         where s'' (hence the smoothed jerk) changes."""
@@ -168,13 +167,35 @@ class TimeLaw:
         return np.unique(np.clip(np.concatenate([np.linspace(0.0, T, int(T / CHECK_DT) + 2), extra]), 0.0, T))
 
 
-def joint_motion(path: ta.SplineInterpolator, law: TimeLaw, t: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Position, velocity, acceleration, jerk (2, n) of both cranks at stretch times t."""
-    s, sd, sdd, sddd = law.smoothed(t)
+# Gauss-Legendre nodes on [0, 1] for the window's position average (q is C1 with a piecewise
+# smooth q'': 16 nodes leave well under 1e-6 rad).
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
+_GL_X, _GL_W = (_GL_X + 1) / 2, _GL_W / 2
+
+
+def raw_motion(path: ta.SplineInterpolator, law: TimeLaw, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Position, velocity, acceleration (2, n) under toppra's law itself (no window) at times t
+    (at rest before 0 and after its end)."""
+    s, sd, sdd, _ = law.raw(np.asarray(t, dtype=float))
     s = np.clip(s, path.ss_waypoints[0], path.ss_waypoints[-1])
     cs = path.cspl
-    p, ps, pss, psss = cs(s).T, cs(s, 1).T, cs(s, 2).T, cs(s, 3).T
-    return p, ps * sd, ps * sdd + pss * sd**2, ps * sddd + 3 * pss * sd * sdd + psss * sd**3
+    ps = cs(s, 1).T
+    return cs(s).T, ps * sd, ps * sdd + cs(s, 2).T * sd**2
+
+
+def joint_motion(path: ta.SplineInterpolator, law: TimeLaw, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Position, velocity, acceleration, jerk (2, n) of both cranks at stretch times t: the motion
+    under toppra's law averaged over the law's window (none: toppra's own, zero jerk between steps)."""
+    t = np.asarray(t, dtype=float)
+    w = law.window
+    q, qd, qdd = raw_motion(path, law, t)
+    if w == 0.0:
+        return q, qd, qdd, np.zeros_like(qd)
+    q0, qd0, qdd0 = raw_motion(path, law, t - w)
+    nodes = (t[None, :] - w * (1 - _GL_X[:, None])).ravel()
+    qn = raw_motion(path, law, nodes)[0].reshape(2, _GL_X.size, t.size)
+    pos = (qn * _GL_W[None, :, None]).sum(axis=1)
+    return pos, (q - q0) / w, (qd - qd0) / w, (qdd - qdd0) / w
 
 
 @dataclass(frozen=True)
@@ -205,15 +226,16 @@ def _retime_stretch(path: ta.SplineInterpolator, caps: _Caps, drive: DriveModel 
 
 
 def _jerk_window(path: ta.SplineInterpolator, law: TimeLaw, jerk: float) -> TimeLaw:
-    """The law smoothed over the shortest window (to 2 %) whose step-smoothing jerk q_s s_w'''
-    is within `jerk` (the terms from the path's curves are checked with the rest)."""
-    def peak(w: float) -> float:
-        lw = replace(law, window=w)
-        s, _, _, sddd = lw.smoothed(lw.check_times())
-        ps = path.cspl(np.clip(s, path.ss_waypoints[0], path.ss_waypoints[-1]), 1).T
-        return float(np.abs(ps * sddd).max())
+    """The law smoothed over the shortest window (to 2 %) whose joint jerk, every term of it, is
+    within `jerk`; where the path's curves alone ask for more, the rounds of _fastest_stretch slow
+    the path down there."""
+    t = law.check_times()
+    qdd = raw_motion(path, law, t)[2]
 
-    hi = max(float(np.abs(path.cspl(law.s, 1)).max()) * float(np.ptp(law.u)) / jerk, 1e-4)
+    def peak(w: float) -> float:
+        return float(np.abs(qdd - raw_motion(path, law, t - w)[2]).max()) / w
+
+    hi = max(float(np.ptp(qdd, axis=1).max()) / jerk, 1e-4)
     while peak(hi) > jerk and hi < law.raw_duration:
         hi *= 2
     lo = hi / 2
@@ -251,10 +273,10 @@ def _fastest_stretch(path: ta.SplineInterpolator, full: _Caps, max_jerk: float, 
                      gridpoints: int, max_rounds: int) -> Piece:
     """The shortest timing of one stretch within every limit.
 
-    The jerk budget is split between the path's curves (a path-speed cap from q_sss) and the
-    smoothing of toppra's acceleration steps; each split in JERK_SHARES is tried and the fastest
-    that passes the closed-form check is kept. Where the smoothed law breaks a limit (averaging
-    the speed over the window lifts it where toppra had slowed for a curve), the path speed is
+    The path's curves cap the path speed first (q_sss s'^3 within a share of the jerk limit, each
+    share in JERK_SHARES tried, the fastest kept); the window is the shortest that meets the whole
+    jerk. Where the smoothed motion still breaks a limit (the jerk of a curve taken fast over the
+    whole window, or a torque, which is not linear in the averaged motion), the path speed is
     capped there, below toppra's by the overshoot, and the stretch retimed. Should that not settle
     in max_rounds, the whole stretch is planned further inside the limits (FALLBACK_SCALES).
     """
@@ -270,7 +292,7 @@ def _fastest_stretch(path: ta.SplineInterpolator, full: _Caps, max_jerk: float, 
         cap = jerk_speed_cap(path, grid, max_jerk, share)
         for _ in range(max_rounds):
             raw = _retime_stretch(path, caps, drive, grid, cap)
-            law = _jerk_window(path, raw, (1 - share) * max_jerk)
+            law = _jerk_window(path, raw, max_jerk)
             r, t, peaks = _overshoot(path, law, full, max_jerk, drive)
             if r.max() <= 1.0:
                 if best is None or law.duration < best[1].duration:

@@ -95,3 +95,22 @@ def test_a_tight_jerk_limit_gives_a_slower_valid_cycle(profile, limits):
     tight = time_optimal(profile, limits)
     check_profile(tight, limits)
     assert tight.cycle_s > time_optimal(profile, ServoLimits(limits.max_velocity, limits.max_acceleration)).cycle_s
+
+
+def test_the_retiming_is_within_5_percent_of_the_jerk_free_bound(profile):
+    """Issue 19, done-means 2: the cell's profile under today's caps and the default servo against
+    toppra's bound on a fine grid with the same velocity, acceleration and torque limits, no jerk
+    limit and no safety factor; and the smoothing leaves the path by little."""
+    import yaml
+
+    from fivebar_packing.linkage.kinematics import mechanism_from_dict
+    from fivebar_packing.motion.servo import drive_model
+    from fivebar_packing.motion.timescale import time_optimal_bound
+    mech = mechanism_from_dict(yaml.safe_load((CONFIG / 'paper_mechanism.yaml').read_text())['mechanism'])
+    drive = drive_model(mech, CONFIG / 'servo.yaml')
+    limits = ServoLimits()
+    fast = time_optimal(profile, limits, drive=drive)
+    check_profile(fast, limits)
+    bound = time_optimal_bound(profile, limits, drive)
+    assert bound <= fast.cycle_s <= 1.05 * bound, (fast.cycle_s, bound)
+    assert drive.torque_check(fast.t, fast.pos, fast.vel, fast.acc)['within']

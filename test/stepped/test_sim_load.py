@@ -2,8 +2,8 @@
 servo's peak curve (drives/sim_load.py) on the SimBus, the cell's default profile runs a whole
 double cycle within the curve, and the same path 2.5 times as fast (a 2 s double cycle) asks for
 up to twice the torque the curve gives, lags and ends in the core's following-error fault naming
-the drive. (At twice the speed the torque passes the curve by up to 38 % for moments only: the
-lag reaches 0.06 rad, inside the cell's 0.2 rad; at 2.25 times it faults.)
+the drive. (At twice the speed the torque passes the curve by up to 40 % for moments only and
+the lag comes near the cell's 0.2 rad without reaching it; from 2.25 times on it faults.)
 
 Deterministic: a CanBridge on a SteppedClock, one `step()` per period, no thread and no sleep.
 """
