@@ -43,9 +43,13 @@ SAFETY = 0.995
 # toppra's grid per stretch, and the time step at which a retimed stretch is checked (s).
 GRID_POINTS = 400
 CHECK_DT = 5e-4
-# Shares of the jerk limit at which the path's own curves (q_sss s'^3) cap the path speed before
-# toppra runs: the window then meets the whole jerk, every term, and rounds cap what is left.
-JERK_SHARES = (0.95,)
+# First no cap from the path's own curves: the window meets the whole jerk, every term, and the
+# rounds slow the path down only where the averaged jerk is still over (a cap from the spline's
+# third derivative, q_sss s'^3 within a share of the jerk limit, jumps at every knot and cost
+# 7-8 % on the synthesised mechanism's stretches). Should that not settle, the cap at this share,
+# then the fallbacks inside the limits with it.
+JERK_SHARES: tuple[float | None, ...] = (None, 0.95)
+FALLBACK_SHARE = 0.95
 FALLBACK_SCALES = (0.9, 0.75, 0.5)
 
 
@@ -273,23 +277,23 @@ def _fastest_stretch(path: ta.SplineInterpolator, full: _Caps, max_jerk: float, 
                      gridpoints: int, max_rounds: int) -> Piece:
     """The shortest timing of one stretch within every limit.
 
-    The path's curves cap the path speed first (q_sss s'^3 within a share of the jerk limit, each
-    share in JERK_SHARES tried, the fastest kept); the window is the shortest that meets the whole
-    jerk. Where the smoothed motion still breaks a limit (the jerk of a curve taken fast over the
-    whole window, or a torque, which is not linear in the averaged motion), the path speed is
-    capped there, below toppra's by the overshoot, and the stretch retimed. Should that not settle
-    in max_rounds, the whole stretch is planned further inside the limits (FALLBACK_SCALES).
+    The window is the shortest that meets the whole jerk. Where the smoothed motion still breaks a
+    limit (the jerk of a curve taken fast over the whole window, or a torque, which is not linear
+    in the averaged motion), the path speed is capped there, below toppra's by the overshoot, and
+    the stretch retimed. Should that not settle in max_rounds, the next entry of JERK_SHARES, then
+    the whole stretch planned further inside the limits (FALLBACK_SCALES).
     """
     grid = np.linspace(0.0, float(path.ss_waypoints[-1]), gridpoints + 1)
     ds = grid[1] - grid[0]
     best: Piece | None = None
     peaks: dict[str, float] = {}
-    for scale, share in [(1.0, sh) for sh in JERK_SHARES] + [(f, JERK_SHARES[0]) for f in FALLBACK_SCALES]:
-        if best is not None and scale < 1.0:
+    for scale, share in [(1.0, sh) for sh in JERK_SHARES] + [(f, FALLBACK_SHARE) for f in FALLBACK_SCALES]:
+        if best is not None:  # the first that settles: the later entries plan more slowly
             break
         caps = _Caps(scale * SAFETY * full.velocity, scale * SAFETY * full.acceleration,
                      scale * SAFETY * full.torque if full.torque is not None else None)
-        cap = jerk_speed_cap(path, grid, max_jerk, share)
+        cap = (jerk_speed_cap(path, grid, max_jerk, share) if share is not None else  # else the velocity's own
+               caps.velocity / np.maximum(np.abs(path.cspl(grid, 1)).max(axis=1), 1e-12))
         for _ in range(max_rounds):
             raw = _retime_stretch(path, caps, drive, grid, cap)
             law = _jerk_window(path, raw, max_jerk)
