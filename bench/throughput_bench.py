@@ -126,21 +126,6 @@ def legacy_time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int
 
 
 
-def _binding(profile: CycleProfile, limits: ServoLimits, drive: Any) -> dict[str, float]:
-    """Share of the moving time at which each limit is used to 90 % or more (jerk from the
-    published samples' acceleration, which is continuous in the new profiles)."""
-    moving = np.abs(profile.vel).max(axis=0) > 1e-6
-    tau = drive.drive_torques(profile.pos, profile.vel, profile.acc)
-    use = {
-        'velocity': np.abs(profile.vel).max(axis=0) / limits.max_velocity,
-        'acceleration': np.abs(profile.acc).max(axis=0) / limits.max_acceleration,
-        'torque': (np.abs(tau) / (drive.servo.peak_at(profile.vel) * (1 - drive.servo.torque_margin))).max(axis=0),
-    }
-    jerk = np.abs(np.diff(profile.acc, axis=1) / np.diff(profile.t)).max(axis=0) / limits.max_jerk
-    use['jerk'] = np.concatenate([jerk, jerk[-1:]])
-    return {k: float((v[moving] >= 0.9).mean()) for k, v in use.items()}
-
-
 def row(name: str, base: CycleProfile, mech: Any, limits: ServoLimits) -> dict[str, Any]:
     drive = drive_model(mech)
     out: dict[str, Any] = dict(mechanism=name, limits=[limits.max_velocity, limits.max_acceleration, limits.max_jerk])
@@ -159,7 +144,7 @@ def row(name: str, base: CycleProfile, mech: Any, limits: ServoLimits) -> dict[s
     out['after_cycle_s'] = new.cycle_s
     out['bound_cycle_s'] = timescale.time_optimal_bound(base, limits, drive)
     out['torques'] = drive.torque_check(new.t, new.pos, new.vel, new.acc)
-    out['binding'] = _binding(new, limits, drive)
+    out['binding'] = timescale.throughput_report(new, limits, drive)['binding']
     return out
 
 

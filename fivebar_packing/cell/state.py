@@ -20,14 +20,15 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..linkage.dynamics import SingularPoseError
 from ..linkage.kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from ..linkage.layout import GeometryError
 from ..linkage.path import DesiredPath, PointsError, default_points_file, load_points, path_from_geometry
 from ..motion import splines
 from ..motion.fit import cycle_profile
 from ..motion.servo import DriveModel, drive_model
-from ..motion.timescale import packages_per_minute, time_optimal
-from ..motion.trajectory import CycleEvent, CycleProfile, ServoLimits, check_profile
+from ..motion.timescale import packages_per_minute, throughput_report, time_optimal
+from ..motion.trajectory import CycleEvent, CycleProfile, LimitError, ServoLimits, check_profile
 from ..synthesis.pipeline import profile_for_mechanism, synthesize
 from ..synthesis.problems import SynthesisError, SynthesisSettings
 from ..synthesis.requirements import Requirements
@@ -91,6 +92,21 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     metrics['drive'] = dict(servo=drive.servo.name, **drive.torque_check(profile.t, profile.pos, profile.vel,
                                                                           profile.acc))
     return profile
+
+
+def throughput_doc(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe: int,
+                   req: CellRequest | None = None) -> dict[str, Any]:
+    """A mechanism's fastest cell cycle (cycle_s: auto under req's caps, dwells and servo; the
+    cell's defaults when None): motion.timescale.throughput_report, or {'error': why} when no
+    timing within the limits exists."""
+    req = req or CellRequest(cycle_s=None)
+    if req.cycle_s is not None:
+        raise ValueError('throughput_doc times the cycle itself: give a CellRequest with cycle_s=None')
+    try:
+        profile, _ = _cell_profile(path, mech, branch_ab, branch_fe, req)
+    except (LimitError, SingularPoseError) as exc:
+        return dict(error=str(exc))
+    return throughput_report(profile, req.limits, req.drive(mech))
 
 
 def state_doc(mech: Mechanism, branch_ab: int, branch_fe: int, profile: CycleProfile, metrics: dict[str, Any],

@@ -26,6 +26,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
+from ..cell.state import throughput_doc
 from ..linkage.kinematics import forward
 from ..linkage.layout import (
     GEOMETRY_FIELDS,
@@ -286,6 +287,16 @@ def _table(comp: dict[str, Any], res: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def _throughput_line(tp: dict[str, Any]) -> str:
+    if 'error' in tp:
+        return f"cell cycle (auto): none within the limits ({tp['error']})"
+    tq = tp['torques']
+    binds = ', '.join(f'{k} {100 * v:.0f} %' for k, v in tp['binding'].items() if v >= 0.005) or 'none'
+    return (f"cell cycle (auto, {tp['servo']}): {tp['cycle_s']:.2f} s, {tp['packages_per_minute']:.1f} packages a "
+            f"minute; peak torque {100 * max(tq['peak_use']):.0f} % of the usable curve, RMS "
+            f"{100 * max(tq['rms_use']):.0f} % of continuous; at >= 90 % of a limit: {binds} of the moving time")
+
+
 def _check_out(out: Path) -> None:
     """Refuse an --out that cannot become a folder now, not after the whole synthesis."""
     try:
@@ -342,6 +353,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     doc['metrics']['paper_style'] = {k: paper_style[k] for k in ('rmse_mm', 'reversals', 'crank_at_paper_timing')}
     doc['comparison'] = comp
     doc['metrics']['synthesis_wall_s'] = elapsed
+    # What the selected mechanism gives in the cell: its fastest double cycle under the cell's
+    # caps, dwells and config/servo.yaml, the torques against the curve, and what binds where.
+    doc['throughput'] = throughput_doc(path, res.mechanism, res.branch_ab, res.branch_fe)
     _atomic_write(out / 'result.json', json.dumps(doc, indent=1))
     if plotting is not None:
         plotting()
@@ -350,6 +364,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(_table(comp, doc))
         status = 'met' if met['requirements_met'] else 'NOT met: ' + '; '.join(met['requirement_failures'])
         print(f'requirements {status}')
+        print(_throughput_line(doc['throughput']))
         print(f'synthesis took {elapsed:.2f} s; wrote {out / "result.json"}')
     if not met['requirements_met']:
         # Even when quiet: a caller must see why the result is not to be used.

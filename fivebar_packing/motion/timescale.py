@@ -385,3 +385,46 @@ def _assemble(profile: CycleProfile, pieces: list[Piece],
 def packages_per_minute(profile: CycleProfile) -> float:
     """Two packages (M and N) per double cycle."""
     return 120.0 / profile.cycle_s
+
+
+BINDING_USE = 0.9  # a limit binds where the motion uses this share of it or more
+
+
+def _stretch_names(profile: CycleProfile) -> list[tuple[str, float, float]]:
+    """(name, start, end) of each stretch of motion between the stops: 'P->M' and so on."""
+    events = sorted(profile.events, key=lambda e: e.t)
+    out = []
+    for a, b in zip(events, [*events[1:], events[0]], strict=True):
+        t0, t1 = a.t + a.dwell_s, b.t if b is not events[0] else profile.cycle_s
+        if t1 > t0:
+            out.append((f"{a.name.split(':')[-1]}->{b.name.split(':')[-1]}", t0, t1))
+    return out
+
+
+def throughput_report(profile: CycleProfile, limits: ServoLimits, drive: DriveModel) -> dict[str, Any]:
+    """What a cycle gives and what binds where: cycle time, packages a minute, the torque check
+    against the servo's curve (DriveModel.torque_check), and for each limit (velocity,
+    acceleration, jerk from the samples, torque against the curve less its margin) the share of
+    the moving time at which it is used to BINDING_USE or more, in all and per stretch."""
+    moving = np.abs(profile.vel).max(axis=0) > 1e-6
+    tau = drive.drive_torques(profile.pos, profile.vel, profile.acc)
+    jerk = np.abs(np.diff(profile.acc, axis=1) / np.diff(profile.t)).max(axis=0) / limits.max_jerk
+    use = {
+        'velocity': np.abs(profile.vel).max(axis=0) / limits.max_velocity,
+        'acceleration': np.abs(profile.acc).max(axis=0) / limits.max_acceleration,
+        'jerk': np.concatenate([jerk, jerk[-1:]]),
+        'torque': (np.abs(tau) / (drive.servo.peak_at(profile.vel) * (1 - drive.servo.torque_margin))).max(axis=0),
+    }
+    binds = {k: v >= BINDING_USE for k, v in use.items()}
+    where: dict[str, dict[str, float]] = {}
+    for name, t0, t1 in _stretch_names(profile):
+        span = moving & (profile.t >= t0) & (profile.t <= t1)
+        if span.any():
+            shares = {k: float(b[span].mean()) for k, b in binds.items()}
+            where[name] = {k: v for k, v in shares.items() if v > 0}
+    return dict(cycle_s=profile.cycle_s, packages_per_minute=packages_per_minute(profile), servo=drive.servo.name,
+                limits=dict(max_velocity=limits.max_velocity, max_acceleration=limits.max_acceleration,
+                            max_jerk=limits.max_jerk, torque_margin=drive.servo.torque_margin),
+                torques=drive.torque_check(profile.t, profile.pos, profile.vel, profile.acc),
+                binding={k: float(b[moving].mean()) if moving.any() else 0.0 for k, b in binds.items()},
+                binding_where=where)

@@ -149,6 +149,16 @@ def test_quick_run_writes_result_json_and_plots(tmp_path):
     assert len(doc['points']['t']) == 72
     for png in ('pareto_fronts.png', 'crank_profiles.png', 'path.png'):
         assert (out / png).stat().st_size > 10_000
+    # The selected mechanism in the cell: its fastest cycle under the default caps and servo.
+    tp = doc['throughput']
+    assert tp['packages_per_minute'] == pytest.approx(120.0 / tp['cycle_s'])
+    assert 2.0 < tp['cycle_s'] < 12.0 and 'SGM7J' in tp['servo']
+    # The retiming keeps the peak within the curve less its margin; the RMS is reported, not
+    # planned for (a tiny run's heavy mechanism may overheat its motors at its fastest cycle).
+    assert max(tp['torques']['peak_use']) <= 1.0 + 1e-6 and len(tp['torques']['rms_use']) == 2
+    assert set(tp['binding']) == {'velocity', 'acceleration', 'jerk', 'torque'}
+    assert set(tp['binding_where']) == {'P->M', 'M->P', 'P->N', 'N->P'}
+    assert max(tp['binding'].values()) > 0.1  # the fastest cycle leans on some limit
 
 
 def _independent_check(doc):
