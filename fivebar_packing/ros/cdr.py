@@ -104,6 +104,35 @@ class SetpointsCdr:
         return out
 
 
+# -- sensor_msgs/JointState, written from a template ----------------------------------------------
+class JointStateCdr:
+    """sensor_msgs/JointState with these joint names and no effort, serialised by patching the
+    stamp and the doubles into a template: the bridge publishes joint_states at 125 Hz, and
+    building the Python message for rclpy to convert cost it several times the publish itself."""
+
+    def __init__(self, names: tuple[str, ...]):
+        w = _CdrWriter()
+        w.i32(0)
+        w.u32(0)
+        w.string('')  # frame_id
+        w.u32(len(names))
+        for name in names:
+            w.string(name)
+        zeros = np.zeros(len(names))
+        self._pos_at, self._vel_at = w.doubles(zeros), w.doubles(zeros)
+        w.doubles(())  # effort
+        self.names = tuple(names)
+        self._template = bytes(w.buf)
+        self._fmt = f'<{len(names)}d'
+
+    def encode(self, stamp_ns: int, pos: Any, vel: Any) -> bytes:
+        buf = bytearray(self._template)
+        struct.pack_into('<iI', buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+        struct.pack_into(self._fmt, buf, self._pos_at, *pos)
+        struct.pack_into(self._fmt, buf, self._vel_at, *vel)
+        return bytes(buf)
+
+
 class _CdrReader:
     """Little-endian CDR (the ROS 2 default), aligned from the end of the 4-byte encapsulation."""
 

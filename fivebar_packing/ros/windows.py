@@ -6,7 +6,8 @@ import numpy as np
 from rclpy.serialization import deserialize_message
 from trajectory_msgs.msg import JointTrajectory
 
-from ..drives.setpoints import JointLimits, SetpointError, SetpointWindow, check_window
+from ..drives.native import mc as _motor_core
+from ..drives.setpoints import JointLimits, SetpointError, SetpointWindow, check_window, checked_window
 from .messages import seconds, stamp_seconds
 
 
@@ -29,8 +30,16 @@ def msg_to_window(msg: JointTrajectory, joint_names: tuple[str, ...], limits: Jo
 
 
 def raw_to_window(raw: bytes, joint_names: tuple[str, ...], limits: JointLimits) -> SetpointWindow:
-    """msg_to_window of a serialized message; one that rclpy cannot unpack is a SetpointError too
-    (rclpy raises TypeError or RuntimeError for it, which must not end the node)."""
+    """msg_to_window of a serialized message. A well-formed window of the two joints, the
+    stream's every message, is read by the motor core's CDR reader (native: some 20 us here,
+    where rclpy's conversion to Python objects and back to arrays took 0.6 ms); anything else by
+    rclpy and msg_to_window, which name what is wrong. Bytes that are no JointTrajectory are a
+    SetpointError too (rclpy raises TypeError or RuntimeError for them), never an error that
+    ends the node."""
+    if len(joint_names) == 2:
+        fields = _motor_core.window_from_cdr(raw, list(joint_names))
+        if fields is not None:
+            return checked_window(*fields, limits, joint_names)
     try:
         msg = deserialize_message(raw, JointTrajectory)
     except (TypeError, RuntimeError) as exc:

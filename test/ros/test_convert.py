@@ -6,12 +6,15 @@ from builtin_interfaces.msg import Time
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from fivebar_packing.drives.native import mc
 from fivebar_packing.drives.setpoints import JointLimits, SetpointError
 from fivebar_packing.ros.cdr import (
     CdrPoint,
     CdrTrajectory,
+    JointStateCdr,
     SetpointsCdr,
     _trajectory_writer,
     cdr_to_trajectory,
@@ -148,3 +151,53 @@ def test_the_setpoint_template_is_setpoints_to_msg_serialized(data, n_points, st
         mine = out[i].tobytes()
         _assert_same_bytes(mine, serialize_message(msg))
         assert deserialize_message(mine, JointTrajectory) == msg
+
+
+# -- the bridge's fast paths: windows read natively, joint_states from a template ---------------
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(_trajectories(), st.integers(0, 999_999_999), st.booleans())
+def test_the_native_window_reader_reads_what_rclpy_reads(msg, nanosec, swap):
+    """The motor core's CDR reader (window_from_cdr) against rclpy's serialisation: the same
+    doubles, in the order of the names asked for, for every message of the two joints whose every
+    point carries two positions, velocities and accelerations; None for every other (the Python
+    path then names what is wrong)."""
+    msg.header.stamp.nanosec = nanosec
+    names = tuple(msg.joint_names)
+    want = (names[::-1] if swap else names) if len(names) == 2 else NAMES
+    fields = mc.window_from_cdr(serialize_message(msg), list(want))
+    well_formed = len(names) == 2 and set(names) == set(want) and len(msg.points) > 0 and all(
+        len(p.positions) == len(p.velocities) == len(p.accelerations) == 2 for p in msg.points)
+    assert (fields is not None) == well_formed
+    if fields is None:
+        return
+    t, pos, vel, acc = fields
+    expect_t = (msg.header.stamp.sec + nanosec * 1e-9) + np.array(
+        [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points])
+    order = [names.index(n) for n in want]
+    assert np.array_equal(t, expect_t)
+    for got, field in ((pos, 'positions'), (vel, 'velocities'), (acc, 'accelerations')):
+        assert np.array_equal(got, np.array([list(getattr(p, field)) for p in msg.points])[:, order], equal_nan=True)
+
+
+def test_truncated_or_foreign_bytes_are_left_to_the_python_reader():
+    raw = _raw()
+    assert mc.window_from_cdr(raw, list(NAMES)) is not None
+    end = len(trajectory_to_cdr(cdr_to_trajectory(raw)))  # rclpy's buffer may run on past the message
+    for cut in range(end):  # every prefix: never a crash, never a window
+        assert mc.window_from_cdr(raw[:cut], list(NAMES)) is None
+    assert mc.window_from_cdr(raw, ['crank_ab', 'other']) is None
+    assert mc.window_from_cdr(_raw(names=('crank_ab', 'crank_ab')), list(NAMES)) is None
+    assert mc.window_from_cdr(b'\x01\x00' + raw[2:], list(NAMES)) is None  # big-endian: not read here
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(st.lists(doubles, min_size=4, max_size=4), st.integers(0, 2**31 * 10**9 - 1),
+       st.sampled_from([('crank_ab', 'crank_fe'), ('a', 'bé')]))
+def test_joint_states_from_the_template_are_what_rclpy_writes(values, stamp_ns, names):
+    mine = JointStateCdr(names).encode(stamp_ns, values[:2], values[2:])
+    msg = deserialize_message(mine, JointState)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp_ns, 1_000_000_000)
+    assert tuple(msg.name) == names and msg.header.frame_id == '' and list(msg.effort) == []
+    assert list(msg.position) == values[:2] and list(msg.velocity) == values[2:]
+    theirs = serialize_message(msg)
+    assert len(theirs) >= len(mine) and deserialize_message(theirs, JointState) == msg
