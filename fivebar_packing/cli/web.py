@@ -167,7 +167,9 @@ class RosSide:
 
     def _spin(self) -> None:
         while not self._stop.is_set() and rclpy.ok(context=self.ctx):
-            spin_once(self.ex, self.node, timeout_sec=0.05)
+            # commands wake it (guard condition), answers and messages too: the timeout only paces
+            # the answer deadlines and the fast topics' follow-up (each idle wake rebuilds the wait set)
+            spin_once(self.ex, self.node, timeout_sec=0.25)
             if self._pending:
                 self._check_pending()
             self._follow_fast_topics()
