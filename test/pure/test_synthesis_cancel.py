@@ -25,7 +25,9 @@ def _alive(pid: int) -> bool:
     return Path(f'/proc/{pid}').is_dir() and 'zombie' not in Path(f'/proc/{pid}/status').read_text()
 
 
-def test_sigterm_mid_synthesis_reports_cancelled_and_ends_the_pool():
+def test_sigterm_mid_synthesis_reports_cancelled_and_ends_the_pool(monkeypatch):
+    # a pool of two whatever the run's default (scripts/test runs this tier with one worker each)
+    monkeypatch.setenv('FIVEBAR_SYNTH_WORKERS', '2')
     ctx = mp.get_context('spawn')
     q = ctx.Queue()
     proc = ctx.Process(target=cell.worker_main, args=(cell.CellRequest(), q))
