@@ -15,6 +15,8 @@ from fivebar_packing.cli.synth import main
 from fivebar_packing.linkage.path import default_points_file, load_points
 from fivebar_packing.synthesis import paper
 
+pytestmark = pytest.mark.cpu_only  # no ROS, no clock: run on both cores (scripts/test)
+
 SCRIPT = Path(sys.executable).with_name('fivebar-synth')
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.cpu_only  # no ROS, no clock: run on both cores (scripts/test)
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -9,7 +9,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import fivebar_packing._motor_core  # noqa: F401  (a missing build fails here, not in stubtest)
+
+pytestmark = pytest.mark.cpu_only  # no ROS, no clock: run on both cores (scripts/test)
 
 ROOT = Path(__file__).resolve().parents[2]
 STUBS = ROOT / 'fivebar_packing' / '_motor_core'
