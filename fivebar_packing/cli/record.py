@@ -83,11 +83,9 @@ def request_qos(offers: list[QoSProfile], topic: str) -> QoSProfile:
 class Recorder(Node):
     """Subscribes raw to each topic once it has a publisher; puts what comes on `out` for the writer thread."""
 
-    def __init__(self, context: Context, ns: str, topics: list[tuple[str, str]], out: queue.SimpleQueue[Any],
-                 setpoints_hz: float | None = None):
+    def __init__(self, context: Context, ns: str, topics: list[tuple[str, str]], out: queue.SimpleQueue[Any]):
         super().__init__('fivebar_record', context=context)
         self.ns, self.out = ns, out
-        self.setpoints_hz = setpoints_hz  # decimated to this rate by Recording
         self._takers = PolledTakers(self, TAKE_HZ)
         self.pending = {full_name(ns, t): (t, ty) for t, ty in topics}
         self.subscribed: list[str] = []
@@ -302,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     this_host_only()  # as every process of the cell: DDS on this machine only unless the environment opens it
     ctx = Context()
     rclpy.init(args=['fivebar_record', *raw[i:]], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    node = Recorder(ctx, args.namespace, topics, q, args.setpoints_hz if args.setpoints == 'decimated' else None)
+    node = Recorder(ctx, args.namespace, topics, q)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     thread.start()

@@ -147,7 +147,9 @@ class CanBridgeNode(LifecycleNode):
                        self.get_parameter('sim_load_file').value) if self.simulate else None
         self._feedback_period = 1.0 / self.get_parameter('joint_states_rate_hz').value
         self._last_feedback_time = 0.0
-        self._joint_cdr = JointStateCdr(self.cfg.names)  # joint_states, serialised from a template
+        # joint_states serialised from a template (joint_names is fixed once the node runs: the
+        # live parameter changes take only limits and timeouts)
+        self._joint_cdr = JointStateCdr(self.cfg.names)
         self.stream_count = 0  # setpoint messages taken (diagnostics: the stream rate)
         self._stream_mark = (time.monotonic(), 0)
         self._take_interval = 0.008
@@ -470,8 +472,6 @@ class CanBridgeNode(LifecycleNode):
         if t == self._last_feedback_time:
             return
         self._last_feedback_time = t
-        if self._joint_cdr.names != self.cfg.names:
-            self._joint_cdr = JointStateCdr(self.cfg.names)
         try:
             self.joint_pub.publish(self._joint_cdr.encode(round(t * 1e9), [a.position for a in axes],
                                                           [a.velocity for a in axes]))

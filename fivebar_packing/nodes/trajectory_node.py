@@ -80,7 +80,7 @@ from ..ros import params as prm
 from ..ros.cdr import SetpointsCdr
 from ..ros.markers import scene_markers, scene_static_markers
 from ..ros.messages import MessageError, raw_to_profile
-from ..ros.spin import NEWEST_ONLY, PolledCallbackGroup, StartRefusedError, run_node
+from ..ros.spin import PolledTaker, StartRefusedError, run_node
 from ..ros.streams import stream_identity
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -220,8 +220,8 @@ class TrajectoryNode(Node):
         # joint_states (125 Hz) is taken, newest only, where it is used (the markers, a start, the
         # state timer's take-up check) rather than by an executor callback per message, which woke
         # this node's executor 125 times a second for a figure read at most 20 times a second.
-        self._joint_states = self.create_subscription(JointState, 'joint_states', lambda _: None, NEWEST_ONLY,
-                                                      callback_group=PolledCallbackGroup())
+        self._joint_states = PolledTaker(self, JointState, 'joint_states', lambda msg, _: self._on_feedback(msg),
+                                         raw=False)
         self.create_subscription(String, 'can_bridge/state', self._on_bridge_state, BRIDGE_STATE_QOS,
                                  callback_group=group)
         self._view_group = MutuallyExclusiveCallbackGroup()
@@ -300,14 +300,6 @@ class TrajectoryNode(Node):
         except (MessageError, LimitError) as exc:
             self.get_logger().error(f'crank profile refused, the running one continues: {exc}')
 
-    def _take_feedback(self) -> None:
-        """The newest joint_states message since the last take, if any (executor threads only)."""
-        newest = None
-        while (taken := self._joint_states.handle.take_message(JointState, False)) is not None:
-            newest = taken[0]
-        if newest is not None:
-            self._on_feedback(newest)
-
     def _on_feedback(self, msg: JointState) -> None:
         try:
             idx = [list(msg.name).index(n) for n in self.params.joint_names]
@@ -362,7 +354,7 @@ class TrajectoryNode(Node):
         scene = self._scene
         if scene is None:
             return
-        self._take_feedback()
+        self._joint_states.take()
         fresh = self._feedback is not None and self._mono() - self._feedback_at < FEEDBACK_FRESH_S
         with self._lock:
             theta = self._feedback[0] if fresh and self._feedback is not None else \
@@ -396,7 +388,7 @@ class TrajectoryNode(Node):
 
     # -- services -----------------------------------------------------------------------------
     def _do_start(self) -> str:
-        self._take_feedback()
+        self._joint_states.take()
         with self._lock:
             fb = self._feedback
             at_rest = self.seq.phase in (Phase.IDLE, Phase.HOLDING)
@@ -434,7 +426,7 @@ class TrajectoryNode(Node):
         return response
 
     def _publish_state(self) -> None:
-        self._take_feedback()
+        self._joint_states.take()
         if (self._markers_timer is None) == (self.markers_pub.get_subscription_count() > 0):
             self._set_markers_rate()  # a view came or went
         with self._lock:

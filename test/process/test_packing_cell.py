@@ -88,9 +88,10 @@ def test_run_command_packs_three_cycles_while_the_monitor_and_a_client_watch(tmp
     monitor = None
     try:
         assert spin_for(ex, 120.0, lambda: events), 'no cycle event\n' + _logs(tmp_path, cell_out.read_text())
-        # 4 s: the three cycles end about 13 s after the first event at the servo model's 4.97 s
-        # cycle, and a window reaching past the cell's end would find every topic silent
-        monitor = subprocess.Popen([str(BIN / 'fivebar-monitor'), '--duration', '4', '--plain', '--check'], env=env,
+        # 6 s: the three cycles end about 13 s after the first event at the servo model's ~4.7 s
+        # cycle, and a window reaching past the cell's end would find every topic silent; 4 s once
+        # left the 1 Hz /diagnostics silent (the monitor's own start-up eats into its window)
+        monitor = subprocess.Popen([str(BIN / 'fivebar-monitor'), '--duration', '6', '--plain', '--check'], env=env,
                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                    start_new_session=True)
         n0, m0 = len(arrivals), len(markers)
