@@ -25,9 +25,9 @@
       zero_offset: 0
       position_min: -1000000.0
       position_max: 1000000.0
-    max_velocity: 6.0         # rad/s: setpoints above never reach the bus
-    max_acceleration: 40.0    # rad/s^2
-    quick_stop_deceleration: 80.0  # rad/s^2, written to 0x6085
+    max_velocity: 10.0        # rad/s: setpoints above never reach the bus (= trajectory_node's caps)
+    max_acceleration: 150.0   # rad/s^2
+    quick_stop_deceleration: 150.0  # rad/s^2, written to 0x6085: as hard as the cycle's own braking
     watchdog_s: 0.1           # no fresh setpoint for this long while following: fault, stop both
     following_error_limit: 0.2  # rad; also the drives' 0x6065 window
     heartbeat_period_s: 0.1   # drives' producer heartbeat (0x1017)

@@ -11,18 +11,18 @@
     dwell_p_s: 0.3           # cranks stopped at P for the grasp
     dwell_m_s: 0.2           # ... at M and N for the release
     dwell_n_s: 0.2
-    max_velocity: 6.0        # servo limits, both cranks
-    max_acceleration: 40.0
-    max_jerk: 5000.0
+    max_velocity: 10.0       # caps besides config/servo.yaml's torque curve (config/packing_cell.yaml says why)
+    max_acceleration: 150.0
+    max_jerk: 15000.0
     state_dir: "/tmp/fivebar_packing"   # last good result (state.json), written atomically
 /**/trajectory_node:
   ros__parameters:
     motor_rate_hz: 500       # setpoint rate (50..1000), read-only after start
     lookahead_s: 0.02        # look-ahead points in each message
     lookahead_stride: 1      # motor periods between look-ahead points
-    max_velocity: 6.0        # refuse profiles beyond these; start/stop moves keep within them
-    max_acceleration: 40.0
-    max_jerk: 5000.0
+    max_velocity: 10.0       # refuse profiles beyond these; start/stop moves keep within them
+    max_acceleration: 150.0
+    max_jerk: 15000.0
     crate_rows: 2            # Table 1: 365 mm / 180 mm
     crate_layers: 5          # Table 1: 330 mm / 60 mm
     auto_start: true         # start cycling when a profile arrives (simulation); false on a real cell

@@ -13,9 +13,15 @@
     dwell_p_s: 0.3           # cranks stopped at P for the grasp
     dwell_m_s: 0.2           # ... at M and N for the release
     dwell_n_s: 0.2
-    max_velocity: 6.0        # servo limits, both cranks
-    max_acceleration: 40.0
-    max_jerk: 5000.0
+    # Caps on both cranks besides config/servo.yaml's torque curve (cycle_s: auto plans within both).
+    # Where they sit: at 10 rad/s (955 rpm at the motor, a third of its rated speed) the planned peak
+    # torque reaches the curve less its margin, and the RMS torque stays under 90 % of the
+    # continuous rating (bench/throughput_bench.py); faster caps buy little more (12 rad/s, 200 rad/s^2:
+    # 9 % shorter) at 98 % of the continuous rating. The node defaults (6.0, 40.0, 5000.0) are the
+    # conservative caps for a drive without its servo file.
+    max_velocity: 10.0
+    max_acceleration: 150.0
+    max_jerk: 15000.0
     # state_dir (the last good result, state.json): packing_cell gives each cell its own,
     # /tmp/fivebar_packing/<namespace>-domain<ROS_DOMAIN_ID>/state; set it here to choose another
 /**/trajectory_node:
@@ -25,9 +31,9 @@
                              # stream path, seen on a loaded 2-core machine with 20 and 40 ms look-aheads
     lookahead_stride: 5      # a look-ahead point every 5 periods (10 ms at 500 Hz): 11 points, not 51; the
                              # bridge interpolates between them
-    max_velocity: 6.0        # refuse profiles beyond these; start/stop moves keep within them
-    max_acceleration: 40.0
-    max_jerk: 5000.0
+    max_velocity: 10.0       # refuse profiles beyond these; start/stop moves keep within them (= synthesis_node's)
+    max_acceleration: 150.0
+    max_jerk: 15000.0
     crate_rows: 2            # Table 1: 365 mm / 180 mm
     crate_layers: 5          # Table 1: 330 mm / 60 mm
     auto_start: true         # start cycling when a profile arrives (simulation); false on a real cell
@@ -56,9 +62,9 @@
       zero_offset: 0
       position_min: -1000000.0
       position_max: 1000000.0
-    max_velocity: 6.0         # rad/s: setpoints above never reach the bus
-    max_acceleration: 40.0    # rad/s^2
-    quick_stop_deceleration: 80.0  # rad/s^2, written to 0x6085
+    max_velocity: 10.0        # rad/s: setpoints above never reach the bus (= trajectory_node's caps)
+    max_acceleration: 150.0   # rad/s^2
+    quick_stop_deceleration: 150.0  # rad/s^2, written to 0x6085: as hard as the cycle's own braking
     watchdog_s: 0.2           # no fresh setpoint for this long while following: fault, stop both. Above
                               # trajectory_node's lookahead_s (0.1) + starve_grace_s (0.04): a stall the
                               # look-ahead covers does not stop the cell (the node default 0.1 suits its

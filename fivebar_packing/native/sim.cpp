@@ -92,7 +92,10 @@ struct SimDrive::Impl {
   int64_t target = 0;
   bool ferr_active = false;
   double ferr_since = 0.0;
-  double t = 0.0;  // simulated time, s (the interpolation period per SYNC)
+  double t = 0.0;  // simulated time, s (advanced by the time between SYNCs)
+  int64_t last_sync_ns = -1;  // the last SYNC's bus time; -1: none since NMT start
+  double goal0 = 0.0;         // the last SYNC's goal (counts), where the target's ramp starts
+  bool have_goal0 = false;    // false: not following at the last SYNC (the goal steps)
   uint64_t n_syncs = 0;
   bool imposed = false;  // the bus's torque limit for the next SYNC (load model)
   double imposed_acc = 0.0;
@@ -217,6 +220,8 @@ struct SimDrive::Impl {
     n_rpdo = read_pdo_maps(0x1400, 0x1600, rpdo);
     n_tpdo = read_pdo_maps(0x1800, 0x1A00, tpdo);
     dt = period();
+    last_sync_ns = -1;
+    have_goal0 = false;
     mode_op = static_cast<int>(od.get(0x6060, 0));
     qs_dec = static_cast<double>(od.get(0x6085, 0));
     ferr_window = static_cast<double>(od.get(0x6065, 0, 4294967295LL));
@@ -345,38 +350,63 @@ struct SimDrive::Impl {
 
   double csp_goal() const { return pos + static_cast<double>(wrap32(target - round_i(pos))); }
 
-  // The first-order lag's next position towards the goal.
-  double lag_step(double goal) const {
+  // The time the drive moves for at a SYNC at t_ns: since the last SYNC, as on a real axis. A
+  // late or skipped SYNC carries targets sampled that much later; moving for the nominal period
+  // instead would read as a step of the target, asking the load for a burst of torque that no
+  // real drive sees. The first SYNC, and the first after SYNC was lost (over 25 periods), move
+  // for one period.
+  double sync_dt(int64_t t_ns) const {
+    const double h = static_cast<double>(t_ns - last_sync_ns) * 1e-9;
+    if (last_sync_ns < 0 || !(h > 0) || h > 25.0 * dt) return dt;
+    return std::max(h, 0.25 * dt);
+  }
+
+  // The first-order lag's position and velocity after h seconds of the target moving linearly
+  // from the last SYNC's goal to this one (a CSP drive's linear interpolation). On a steady ramp
+  // it moves at the ramp's speed whatever h is, so a late SYNC asks no torque of its own.
+  void lag_move(double goal, double h, double& p1, double& v1) const {
+    const double r = have_goal0 ? (goal - goal0) / h : 0.0;
     const double lag = inj_lag.load(std::memory_order_relaxed);
-    const double gain = lag > 0 ? 1.0 - std::exp(-dt / lag) : 1.0;
-    return pos + (goal - pos) * gain;
+    if (!(lag > 0)) {
+      p1 = goal, v1 = r;
+      return;
+    }
+    const double e = std::exp(-h / lag);
+    const double dev = pos - (have_goal0 ? goal0 : goal) + r * lag;  // off the ramp's steady lag
+    p1 = goal - r * lag + dev * e;
+    v1 = r - dev * e / lag;
   }
 
   void on_sync(int64_t t_ns, std::vector<Frame>& out) {
     ++n_syncs;
-    t += dt;
-    const double prev = pos;
+    const double h = sync_dt(t_ns);
+    last_sync_ns = t_ns;
+    t += h;
     const bool limited = imposed;
     imposed = false;
     if (sm.follows_target() && mode_op == MODE_CSP && has_target) {
       const double goal = csp_goal();
       if (limited) {  // the torque the lag asks for is past the curve: the load's acceleration
-        vel += imposed_acc * dt;
-        pos += vel * dt;
+        vel += imposed_acc * h;
+        pos += vel * h;
         ++n_limited;
       } else {
-        pos = lag_step(goal);
-        vel = (pos - prev) / dt;
+        double p1 = 0, v1 = 0;
+        lag_move(goal, h, p1, v1);
+        pos = p1, vel = v1;
       }
+      goal0 = goal, have_goal0 = true;
       ferr = goal - pos;
       check_following_error(t_ns, out);
     } else if (sm.braking()) {
-      const double dec = qs_dec * dt;
+      have_goal0 = false;
+      const double dec = qs_dec * h;
       vel = std::copysign(std::max(std::fabs(vel) - dec, 0.0), vel);
-      pos += vel * dt;
+      pos += vel * h;
       ferr = 0.0;
       if (vel == 0.0) sm.fault_reaction_done();
     } else {
+      have_goal0 = false;
       vel = 0.0;
       ferr = 0.0;
     }
@@ -492,13 +522,15 @@ SimDrive::~SimDrive() = default;
 void SimDrive::on_frame(const Frame& f, int64_t t_ns, std::vector<Frame>& out) { impl_->on_frame(f, t_ns, out); }
 void SimDrive::advance(int64_t t_ns, std::vector<Frame>& out) { impl_->advance(t_ns, out); }
 
-bool SimDrive::csp_demand(double& pos, double& vel, double& acc) const {
+bool SimDrive::csp_demand(int64_t t_ns, double& pos, double& vel, double& acc) const {
   const Impl& d = *impl_;
   if (!d.follows_csp()) return false;
-  const double next = d.lag_step(d.csp_goal());
+  const double h = d.sync_dt(t_ns);
+  double p1 = 0, v1 = 0;
+  d.lag_move(d.csp_goal(), h, p1, v1);
   pos = d.pos;
   vel = d.vel;
-  acc = ((next - d.pos) / d.dt - d.vel) / d.dt;
+  acc = (v1 - d.vel) / h;
   return true;
 }
 

@@ -91,9 +91,9 @@ class SimDrive {
   // ---- called by SimBus on the core's thread ----
   void on_frame(const Frame& f, int64_t t_ns, std::vector<Frame>& out);  // out: frames it answers with
   void advance(int64_t t_ns, std::vector<Frame>& out);
-  // The motion the next SYNC would make when following in CSP (counts, counts/s, counts/s^2 of
+  // The motion a SYNC at t_ns would make when following in CSP (counts, counts/s, counts/s^2 of
   // the lag's demand); false when the drive would not follow its target at that SYNC.
-  bool csp_demand(double& pos, double& vel, double& acc) const;
+  bool csp_demand(int64_t t_ns, double& pos, double& vel, double& acc) const;
   // The acceleration (counts/s^2) of the next SYNC in place of the lag's: the torque limit.
   void impose_acceleration(double acc);
   void note_torque_use(double use);  // |torque| / peak curve the lag asked for (peak_torque_use)

@@ -108,7 +108,7 @@ struct SimBus::Impl {
     for (int k = 0; k < 2; ++k) {
       double p = 0, v = 0, acc = 0;
       SimDrive& d = *drives[static_cast<size_t>(load_drive[k])];
-      follows[k] = d.csp_demand(p, v, acc);
+      follows[k] = d.csp_demand(now_ns, p, v, acc);
       if (!follows[k]) {
         p = d.position_counts();
         v = d.velocity_counts();

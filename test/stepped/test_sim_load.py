@@ -1,19 +1,22 @@
 """The simulated drives feel the load (issue 19, point 5): with the linkage's dynamics and the
 servo's peak curve (drives/sim_load.py) on the SimBus, the cell's default profile runs a whole
 double cycle within the curve, and the same path 2.5 times as fast (a 2 s double cycle) asks for
-up to twice the torque the curve gives, lags and ends in the core's following-error fault naming
-the drive. (At twice the speed the torque passes the curve by up to 40 % for moments only and
-the lag comes near the cell's 0.2 rad without reaching it; from 2.25 times on it faults.)
+more torque than the curve gives, lags and ends in the core's following-error fault naming the
+drive. (Under the nodes' default caps: at 1.5 times the speed the torque passes the curve for a
+few SYNCs only, at 1.75 times the lag reaches half the cell's 0.2 rad, from twice on it faults.)
+Late and skipped SYNCs, as a busy host sends them, cost the drives nothing of their own.
 
 Deterministic: a CanBridge on a SteppedClock, one `step()` per period, no thread and no sleep.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 import fivebar_packing._motor_core as mc
 from fivebar_packing.cell.state import CellRequest, doc_mechanism, doc_profile, paper_state
@@ -36,18 +39,33 @@ PERIOD = 1.0 / RATE
 POINTS = 11  # a window like trajectory_node's: now + k periods
 
 
-@pytest.fixture(scope='module')
-def cell() -> tuple[CycleProfile, SimSpec]:
-    """The default cell profile (cycle_s: auto, the paper's mechanism, config/servo.yaml) and the
-    simulated drives with that mechanism's load."""
-    doc = paper_state(CellRequest(cycle_s=None), shipped_config('paper_mechanism.yaml'))
+def paper_cell(req: CellRequest) -> tuple[CycleProfile, SimSpec]:
+    """The cell profile of the paper's mechanism under req (cycle_s: auto, config/servo.yaml) and
+    the simulated drives with that mechanism's load."""
+    doc = paper_state(req, shipped_config('paper_mechanism.yaml'))
     return doc_profile(doc), sim_spec(load_file='paper_mechanism.yaml')
 
 
-def run_cycle(profile: CycleProfile, sim: SimSpec, speed: float = 1.0) -> tuple[CanBridge, float]:
+@pytest.fixture(scope='module')
+def cell() -> tuple[CycleProfile, SimSpec]:
+    """Under the nodes' default caps (6 rad/s, 40 rad/s^2, 5000 rad/s^3)."""
+    return paper_cell(CellRequest(cycle_s=None))
+
+
+@pytest.fixture(scope='module')
+def shipped_cell() -> tuple[CycleProfile, SimSpec]:
+    """Under the caps of config/packing_cell.yaml, where the torque curve binds."""
+    caps = yaml.safe_load(shipped_config('packing_cell.yaml').read_text())['/**/synthesis_node']['ros__parameters']
+    return paper_cell(CellRequest(cycle_s=None, **{k: float(caps[k]) for k in
+                                                   ('max_velocity', 'max_acceleration', 'max_jerk')}))
+
+
+def run_cycle(profile: CycleProfile, sim: SimSpec, speed: float = 1.0,
+              late: Callable[[int], int] | None = None) -> tuple[CanBridge, float]:
     """Stream one double cycle of `profile` played `speed` times as fast to a bridge on simulated
-    drives; ends at the cycle's end or at a fault. Returns the bridge and the largest following
-    error seen (rad)."""
+    drives; ends at the cycle's end or at a fault. late(k): periods the host misses before the
+    k-th SYNC (the loop then sends it that much later, its targets sampled then). Returns the
+    bridge and the largest following error seen (rad)."""
     cfg = BridgeConfig(joints=JOINTS, eds=EDS, motor_rate_hz=RATE,
                        limits=JointLimits(max_velocity=30.0, max_acceleration=500.0))  # the core passes both profiles
     start = profile.sample(0.0)[0][:, 0]
@@ -56,10 +74,15 @@ def run_cycle(profile: CycleProfile, sim: SimSpec, speed: float = 1.0) -> tuple[
     bridge.open()
     t0 = bridge.clock.now + 0.37 * PERIOD
     worst = 0.0
-    for _ in range(int(profile.cycle_s / speed / PERIOD)):
+    k = 0
+    while bridge.clock.now - t0 < profile.cycle_s / speed:
+        k += 1
+        if late is not None:
+            bridge.clock.now_ns += late(k) * round(PERIOD * 1e9)
         tt = bridge.clock.now + 0.37 * PERIOD + np.arange(POINTS) * PERIOD
         pos, vel, acc = profile.sample(speed * (tt - t0))
-        assert bridge.submit(SetpointWindow(tt, pos.T, speed * vel.T, speed**2 * acc.T)) == ''
+        why = bridge.submit(SetpointWindow(tt, pos.T, speed * vel.T, speed**2 * acc.T))
+        assert why == '', why
         bridge.step()
         snap = bridge.poll()
         if bridge.state == BridgeState.FAULT:
@@ -81,6 +104,23 @@ def test_the_default_profile_runs_a_double_cycle_within_the_torque_curve(cell):
         assert d.torque_limited_syncs == 0
         # The load is felt (gravity and the inertia) and stays inside the planning margin.
         assert 0.2 < d.peak_torque_use < 0.85, d.peak_torque_use
+    bridge.close()
+
+
+def test_at_the_shipped_caps_late_and_skipped_syncs_cost_no_following_error(shipped_cell):
+    """A busy host sends some SYNCs one to five periods late; their targets are sampled that
+    much later. The simulated drives move for the time that passed (as a real axis does), so
+    the torque and the lag stay what they are on time: before, each late SYNC read as a step of
+    the target, asked the load for a burst of torque past the curve, and at the shipped caps
+    ran the cell into a following-error fault."""
+    profile, sim = shipped_cell
+    on_time, worst_on_time = run_cycle(profile, sim)
+    assert on_time.state == BridgeState.FOLLOWING, on_time.reason
+    on_time.close()
+    bridge, worst = run_cycle(profile, sim, late=lambda k: (k % 7 == 0) + (k % 50 == 0) * 2 + (k % 400 == 0) * 4)
+    assert bridge.state == BridgeState.FOLLOWING, bridge.reason
+    assert worst < 1.25 * worst_on_time + 0.002, (worst, worst_on_time)
+    assert all(d.torque_limited_syncs == 0 for d in drives(bridge))
     bridge.close()
 
 

@@ -313,21 +313,24 @@ def test_csp_follows_through_the_lag_and_wraps_int32():
     enable(m, 1, target=start)  # still below 2^31
     d = m.bus.drive(1)
     assert d.position_counts == pytest.approx(start)
-    gain = 1 - math.exp(-0.002 / 0.004)
+    lag, dt = 0.004, 0.002
+    e = math.exp(-dt / lag)
     target32 = start + 1000 - (1 << 32)  # 800 past +2^31: wraps to negative
-    pos = float(start)
+    pos, goal0 = float(start), float(start)  # enable's last SYNC followed its target
     for _ in range(10):
         frames = m.cycle(1, target=target32)
-        prev = pos
         goal = pos + (start + 1000 - round(pos))  # as the drive: the wrapped difference from round(pos)
-        pos += (goal - pos) * gain
+        # the lag's response to the target moving linearly from the last goal to this one
+        r = (goal - goal0) / dt
+        dev = pos - goal0 + r * lag
+        pos, vel, goal0 = goal - r * lag + dev * e, r - dev * e / lag, goal
         (_sw, p32), = tpdo1(frames, 1)
         assert p32 == ((round(pos) + (1 << 31)) % (1 << 32)) - (1 << 31)
-        assert tpdo2(frames, 1) == [round((pos - prev) / 0.002)]
+        assert tpdo2(frames, 1) == [round(vel)]
     assert d.position_counts == pytest.approx(pos)  # unwrapped: past 2^31
     assert d.position_counts > (1 << 31)
     assert p32 < 0
-    assert d.velocity_counts == pytest.approx((pos - prev) / 0.002)
+    assert d.velocity_counts == pytest.approx(vel)
     assert m.read(1, 0x60F4)[4:] == struct.pack('<i', round(goal - pos))
 
 
