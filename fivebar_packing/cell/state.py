@@ -14,7 +14,7 @@ import math
 import os
 import tempfile
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,7 @@ class CellRequest:
     max_acceleration: float = 40.0
     max_jerk: float = 5000.0
     servo_file: str = ''  # the drives and the load (config/servo.yaml when empty): torque limits on auto
+    selection: str = 'gra-c'  # synthesis/selection.SELECTIONS: 'fastest' takes the shortest time-optimal cycle
 
     @property
     def limits(self) -> ServoLimits:
@@ -96,19 +97,38 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     return profile
 
 
+@dataclass(frozen=True)
+class CycleTimer:
+    """A mechanism's fastest cell cycle (cycle_s: auto under req's caps, dwells and servo; the
+    cell's defaults by default): the profile, or called, its double cycle in s (what
+    throughput_doc reports as cycle_s). LimitError or SingularPoseError where no timing within
+    the limits exists. Plain values, so the synthesis can time its candidates ('fastest') in its
+    pool of processes."""
+
+    path: DesiredPath
+    req: CellRequest = CellRequest(cycle_s=None)
+
+    def __post_init__(self) -> None:
+        if self.req.cycle_s is not None:
+            raise ValueError('the cycle is timed here: give a CellRequest with cycle_s=None')
+
+    def profile(self, mech: Mechanism, branch_ab: int, branch_fe: int) -> CycleProfile:
+        return _cell_profile(self.path, mech, branch_ab, branch_fe, self.req)[0]
+
+    def __call__(self, mech: Mechanism, branch_ab: int, branch_fe: int) -> float:
+        return self.profile(mech, branch_ab, branch_fe).cycle_s
+
+
 def throughput_doc(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe: int,
                    req: CellRequest | None = None) -> dict[str, Any]:
-    """A mechanism's fastest cell cycle (cycle_s: auto under req's caps, dwells and servo; the
-    cell's defaults when None): motion.timescale.throughput_report, or {'error': why} when no
-    timing within the limits exists."""
-    req = req or CellRequest(cycle_s=None)
-    if req.cycle_s is not None:
-        raise ValueError('throughput_doc times the cycle itself: give a CellRequest with cycle_s=None')
+    """A mechanism's fastest cell cycle (CycleTimer): motion.timescale.throughput_report, or
+    {'error': why} when no timing within the limits exists."""
+    timer = CycleTimer(path, req or CellRequest(cycle_s=None))
     try:
-        profile, _ = _cell_profile(path, mech, branch_ab, branch_fe, req)
+        profile = timer.profile(mech, branch_ab, branch_fe)
     except (LimitError, SingularPoseError) as exc:
         return dict(error=str(exc))
-    return throughput_report(profile, req.limits, req.drive(mech))
+    return throughput_report(profile, timer.req.limits, timer.req.drive(mech))
 
 
 def state_doc(mech: Mechanism, branch_ab: int, branch_fe: int, profile: CycleProfile, metrics: dict[str, Any],
@@ -141,14 +161,18 @@ def run_request(req: CellRequest, progress: Any = None) -> dict[str, Any]:
     # With cycle_s auto the profile is retimed within the limits below, and checked there.
     reqs = Requirements(max_reversals=synth.max_reversals, vel_std=None, acc_std=None,
                         limits=req.limits if req.cycle_s is not None else None)
-    res = synthesize(path, synth, req.profile_settings(), progress=progress, requirements=reqs)
+    # 'fastest' times each candidate as cycle_s: auto would (the mechanism's best, whatever cycle_s says).
+    timer = CycleTimer(path, replace(req, cycle_s=None)) if req.selection == 'fastest' else None
+    res = synthesize(path, synth, req.profile_settings(), progress=progress, requirements=reqs,
+                     selection=req.selection, cycle_time=timer)
     if not res.metrics['requirements_met']:
         raise SynthesisError('requirements not met: ' + '; '.join(res.metrics['requirement_failures']))
     if progress is not None:
         progress('cell profile', 0, 1)
     metrics = {k: v for k, v in res.metrics.items() if k not in ('selection', 'requirement_checks')}
     profile = _timed(cycle_profile(path, res.profile), req, res.mechanism, metrics)
-    metrics['selection_metrics'] = {k: res.metrics[k] for k in ('rmse_mm', 'requirements_met', 'total_length_mm')}
+    metrics['selection_metrics'] = dict({k: res.metrics[k] for k in ('rmse_mm', 'requirements_met', 'total_length_mm')},
+                                        criterion=res.metrics['selection']['criterion'])
     return state_doc(res.mechanism, res.branch_ab, res.branch_fe, profile, metrics, 'synthesis', path)
 
 

@@ -2,6 +2,7 @@
 
   fivebar-synth path --out FILE.yaml|.csv [--geometry FILE] [--crate-width MM ...]
   fivebar-synth run --out DIR [--points FILE] [--seed N] [--pop N] [--gens N] [--cycle-s S]
+                    [--select gra-c|fastest]
   fivebar-synth evaluate --xA .. --yA .. --L3 .. --L6 .. --alpha .. --beta .. [--points FILE] [--json]
   fivebar-synth animate --result DIR/result.json --out cycle.gif [--frames N] [--fps N] [--still FILE.png]
 
@@ -26,7 +27,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from ..cell.state import throughput_doc
+from ..cell.state import CycleTimer, throughput_doc
 from ..linkage.kinematics import forward
 from ..linkage.layout import (
     GEOMETRY_FIELDS,
@@ -43,6 +44,7 @@ from ..synthesis import paper
 from ..synthesis.compare import comparison
 from ..synthesis.pipeline import InfeasibleLayoutError, default_workers, profile_for_mechanism, synthesize, to_json
 from ..synthesis.problems import Stage1Choice, SynthesisError, SynthesisSettings, evaluate_stage1, evaluate_stage2
+from ..synthesis.selection import SELECTIONS
 
 PROG = 'fivebar-synth'
 EXIT_REQUIREMENTS = 3  # no candidate meets the requirements (result.json says which are unmet)
@@ -115,6 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="largest crank velocity std (rad/s at a 12 s double cycle) a selected mechanism may "
                           "have; default 0.91 (the paper's); 'none' switches the limit off. A preference: where it "
                           "admits no mechanism, the run goes on without it (metrics.selection.vel_std_limit_lifted)")
+    run.add_argument('--select', choices=SELECTIONS, default='gra-c',
+                     help="how the mechanism is picked among the stage-2 candidates that meet every requirement: "
+                          "'gra-c' (default) the first in G-C order; 'fastest' the one with the shortest "
+                          "time-optimal double cycle (cycle_s: auto under the cell's caps and config/servo.yaml), "
+                          "every candidate up to the requirements' stage2_tries fitted and timed")
     run.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     run.add_argument('--quiet', action='store_true', help='no progress and no table')
     pa = sub.add_parser('path', help="the desired path from the cell's geometry (Section 2.1), as a points file")
@@ -297,6 +304,27 @@ def _throughput_line(tp: dict[str, Any]) -> str:
             f"{100 * max(tq['rms_use']):.0f} % of continuous; at >= 90 % of a limit: {binds} of the moving time")
 
 
+def _fastest_table(sel: dict[str, Any]) -> str:
+    """The candidates of --select fastest: stage-2 index, G-C index, cycle, packages a minute,
+    whether each meets every requirement, and which one was taken."""
+    rows = [('stage-2 #', 'G-C index', 'cycle (s)', 'packages/min', 'met', '')]
+    for t in sel['stage2_tried']:
+        timed = t.get('cycle_s') is not None
+        rows.append((str(t['index']), f"{t['gc_index']:.4f}", f"{t['cycle_s']:.3f}" if timed else '-',
+                     f"{t['packages_per_minute']:.2f}" if timed else '-', 'no' if t['failures'] else 'yes',
+                     'selected' if t['index'] == sel['stage2'] else t.get('timing_error', '')))
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ['--select fastest: the candidates of the stage-1 pivot taken, in G-C order',
+             *('  '.join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows)]
+    if 'gra_c_with_cycle' in sel:
+        g = sel['gra_c_with_cycle']
+        wts = ', '.join(f'{n} {v:.3f}' for n, v in zip(g['objectives'], g['weights'], strict=True))
+        lines.append(f"GRA-C with the cycle as a third objective: CRITIC weights {wts}; its pick #{g['best']}")
+    if 'fastest_fallback' in sel:
+        lines.append(sel['fastest_fallback'])
+    return '\n'.join(lines)
+
+
 def _check_out(out: Path) -> None:
     """Refuse an --out that cannot become a folder now, not after the whole synthesis."""
     try:
@@ -322,7 +350,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         with _Progress(args.quiet) as progress:
-            res = synthesize(path, synth, profile, progress=progress)
+            # 'fastest' times each candidate as doc['throughput'] below times the selected one.
+            timer = CycleTimer(path) if args.select == 'fastest' else None
+            res = synthesize(path, synth, profile, progress=progress, selection=args.select, cycle_time=timer)
     except InfeasibleLayoutError as exc:
         # Valid points that no mechanism of this kind can serve: what the user must change is
         # the layout, not the input's form (exit 3, like unmet requirements; result.json says why).
@@ -365,6 +395,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         status = 'met' if met['requirements_met'] else 'NOT met: ' + '; '.join(met['requirement_failures'])
         print(f'requirements {status}')
         print(_throughput_line(doc['throughput']))
+        if met['selection']['criterion'] == 'fastest':
+            print(_fastest_table(met['selection']))
         print(f'synthesis took {elapsed:.2f} s; wrote {out / "result.json"}')
     if not met['requirements_met']:
         # Even when quiet: a caller must see why the result is not to be used.

@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
 import signal
 from collections.abc import Callable, Hashable, Iterator
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from itertools import islice
 from typing import Any
 
 import numpy as np
 
+from ..linkage.dynamics import SingularPoseError
 from ..linkage.kinematics import Mechanism
 from ..linkage.path import DesiredPath
 from ..motion import splines
 from ..motion.fit import CrankProfile, fit_profile, mechanism_angles
+from ..motion.trajectory import LimitError
 from .problems import (
     STAGE1_VARS,
     STAGE2_VARS,
@@ -31,7 +34,13 @@ from .problems import (
     run_nsga2,
 )
 from .requirements import Requirements, requirement_checks, requirement_failures, verify
-from .selection import GraCResult, gra_c
+from .selection import SELECTIONS, GraCResult, gra_c
+
+# A mechanism's time-optimal double cycle (s, dwells included) from its branches (crank AB,
+# crank FE): given by the caller, which knows the cell's caps, dwells and servo (cell/state.py
+# CycleTimer). It raises LimitError or SingularPoseError where no timing within the limits exists.
+CycleTimeFn = Callable[[Mechanism, int, int], float]
+TIMING_ERRORS = (LimitError, SingularPoseError, ValueError, ArithmeticError, np.linalg.LinAlgError)
 
 
 @dataclass(frozen=True)
@@ -95,16 +104,28 @@ def _stage2_job(path: DesiredPath, s1: Stage1Choice, synth: SynthesisSettings) -
         return str(exc)
 
 
+def _time_job(timing: tuple[CycleTimeFn, int, int], mech: Mechanism) -> float | str:
+    """The time-optimal double cycle of one mechanism (s), or why it has none."""
+    cycle_time, branch_ab, branch_fe = timing
+    try:
+        return float(cycle_time(mech, branch_ab, branch_fe))
+    except TIMING_ERRORS as exc:
+        return f'no timing within the limits ({type(exc).__name__}: {exc})'
+
+
 def _fit_job(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: np.ndarray,
-             profile_settings: splines.ProfileSettings, req: Requirements) -> tuple[Any, Any, list[str]]:
-    """The crank profile of one candidate, verified: (profile, metrics, unmet requirements);
-    (None, None, [why]) for a degenerate candidate."""
+             profile_settings: splines.ProfileSettings, req: Requirements,
+             timing: tuple[CycleTimeFn, int, int] | None = None) -> tuple[Any, Any, list[str], float | str | None]:
+    """The crank profile of one candidate, verified: (profile, metrics, unmet requirements, cycle);
+    (None, None, [why], None) for a degenerate candidate. cycle: with timing, the time-optimal
+    double cycle (s) of a candidate that meets the requirements, or why it has none; else None."""
     try:
         cp = fit_profile(path, mech, theta1, theta5, profile_settings)
     except (np.linalg.LinAlgError, ValueError) as exc:
-        return None, None, [f'no crank profile could be fitted ({exc})']
+        return None, None, [f'no crank profile could be fitted ({exc})'], None
     metrics = verify(path, mech, cp)
-    return cp, metrics, requirement_failures(metrics, req)
+    fails = requirement_failures(metrics, req)
+    return cp, metrics, fails, _time_job(timing, mech) if timing is not None and not fails else None
 
 
 def default_workers() -> int:
@@ -200,9 +221,34 @@ def _plan(path: DesiredPath, s1: Stage1Choice, front2: Front, synth: SynthesisSe
     return _Stage2Plan(stage=st2, ev2=ev2, order=order, mechs={j: _mechanism(s1, front2.X[j], ev2, j) for j in order})
 
 
+@dataclass(frozen=True)
+class _Timer:
+    """How the candidates that meet the requirements are timed ('fastest'): fn, in the fit jobs
+    (on the pool, where fn can be pickled) or here after them."""
+
+    fn: CycleTimeFn
+    in_jobs: bool
+
+    @classmethod
+    def make(cls, fn: CycleTimeFn | None, jobs: _Jobs) -> _Timer | None:
+        if fn is None:
+            return None
+        try:
+            pickle.dumps(fn)
+        except (pickle.PicklingError, TypeError, AttributeError):  # a closure or lambda: timed here
+            return cls(fn, in_jobs=jobs.pool is None)
+        return cls(fn, in_jobs=True)
+
+
+def _timing(s1: Stage1Choice, plan: _Stage2Plan, j: int, timer: _Timer) -> tuple[CycleTimeFn, int, int]:
+    return timer.fn, s1.branch, int(plan.ev2.branch[j])
+
+
 def _fit_args(path: DesiredPath, s1: Stage1Choice, plan: _Stage2Plan, j: int,
-              profile_settings: splines.ProfileSettings, req: Requirements) -> tuple[Any, ...]:
-    return (path, plan.mechs[j], s1.theta1, plan.ev2.theta5[j], profile_settings, req)
+              profile_settings: splines.ProfileSettings, req: Requirements,
+              timer: _Timer | None = None) -> tuple[Any, ...]:
+    timing = _timing(s1, plan, j, timer) if timer is not None and timer.in_jobs else None
+    return (path, plan.mechs[j], s1.theta1, plan.ev2.theta5[j], profile_settings, req, timing)
 
 
 @dataclass
@@ -214,6 +260,7 @@ class _Pivot:
     plan: _Stage2Plan
     tried: list[dict[str, Any]]
     best: dict[str, Any] | None = None
+    fitted: dict[int, dict[str, Any]] = field(default_factory=dict)  # every fitted candidate, as best
 
     @property
     def met(self) -> bool:
@@ -222,7 +269,7 @@ class _Pivot:
 
 def _start_pivot(path: DesiredPath, s1: Stage1Choice, i: int, synth: SynthesisSettings,
                  profile_settings: splines.ProfileSettings, req: Requirements,
-                 progress: ProgressFn | None, jobs: _Jobs) -> _Pivot:
+                 progress: ProgressFn | None, jobs: _Jobs, timer: _Timer | None) -> _Pivot:
     """Stage 2 on top of s1 (SynthesisError where it finds nothing feasible); its first fits ahead."""
     front2 = jobs.result(('stage2', i, synth), _stage2_job, path, s1, synth)
     if isinstance(front2, str):
@@ -231,39 +278,80 @@ def _start_pivot(path: DesiredPath, s1: Stage1Choice, i: int, synth: SynthesisSe
         progress('stage2', synth.n_gen, synth.n_gen)
     plan = _plan(path, s1, front2, synth, req)
     for j in plan.order[:max(1, req.stage2_first_tries)]:  # in the order they are needed
-        jobs.ahead(('fit', i, j, synth), _fit_job, *_fit_args(path, s1, plan, j, profile_settings, req))
+        jobs.ahead(('fit', i, j, synth), _fit_job, *_fit_args(path, s1, plan, j, profile_settings, req, timer))
     return _Pivot(index=i, s1=s1, plan=plan, tried=[])
 
 
 def _fit_candidates(pv: _Pivot, lo: int, hi: int, path: DesiredPath, synth: SynthesisSettings,
                     profile_settings: splines.ProfileSettings, req: Requirements, progress: ProgressFn | None,
-                    jobs: _Jobs, idle: Callable[[], None] | None = None) -> bool:
+                    jobs: _Jobs, idle: Callable[[], None] | None = None, timer: _Timer | None = None,
+                    until_met: bool = True) -> bool:
     """Fit the profiles of the pivot's stage-2 candidates lo..hi-1 (G-C order) until one meets
-    the requirements; whether one did."""
+    the requirements (all of them unless until_met); whether one did. With a timer, each one that
+    meets them is timed: cycle_s and packages_per_minute in its entry of pv.tried."""
     cands = pv.plan.order[lo:hi]
     for j in cands:
-        jobs.ahead(('fit', pv.index, j, synth), _fit_job, *_fit_args(path, pv.s1, pv.plan, j, profile_settings, req))
+        args = _fit_args(path, pv.s1, pv.plan, j, profile_settings, req, timer)
+        jobs.ahead(('fit', pv.index, j, synth), _fit_job, *args)
     for j in cands:
-        args = _fit_args(path, pv.s1, pv.plan, j, profile_settings, req)
-        cp, metrics, fails = jobs.result(('fit', pv.index, j, synth), _fit_job, *args, idle=idle)
-        pv.tried.append(dict(index=j, gc_index=float(pv.plan.stage.gra.gc_index[j]), failures=fails))
+        args = _fit_args(path, pv.s1, pv.plan, j, profile_settings, req, timer)
+        cp, metrics, fails, cycle = jobs.result(('fit', pv.index, j, synth), _fit_job, *args, idle=idle)
+        entry: dict[str, Any] = dict(index=j, gc_index=float(pv.plan.stage.gra.gc_index[j]), failures=fails)
+        pv.tried.append(entry)
         if cp is None:  # a degenerate candidate: the next one
             continue
+        if timer is not None and not fails:
+            if cycle is None:  # a timer the pool cannot take
+                cycle = _time_job(_timing(pv.s1, pv.plan, j, timer), pv.plan.mechs[j])
+            if isinstance(cycle, float):  # two packages (M and N) per double cycle
+                entry.update(cycle_s=cycle, packages_per_minute=120.0 / cycle)
+            else:
+                entry.update(cycle_s=None, packages_per_minute=None, timing_error=cycle)
+        elif timer is not None:
+            entry.update(cycle_s=None, packages_per_minute=None)  # not timed: it misses a requirement
         if progress is not None:
             progress('profile', len(pv.tried), req.stage2_tries)
+        fit = dict(stage=pv.plan.stage, index=j, mech=pv.plan.mechs[j], profile=cp, metrics=metrics,
+                   failures=fails, branch=int(pv.plan.ev2.branch[j]))
+        pv.fitted[j] = fit
         if pv.best is None or (not fails and pv.best['failures']):
-            pv.best = dict(stage=pv.plan.stage, index=j, mech=pv.plan.mechs[j], profile=cp, metrics=metrics,
-                           failures=fails, branch=int(pv.plan.ev2.branch[j]))
-        if not fails:
+            pv.best = fit
+        if not fails and until_met:
             break
-    for j in cands:  # fits not needed any more
+    for j in cands if timer is None else []:  # fits not needed any more ('fastest' fits them all next)
         jobs.drop(('fit', pv.index, j, synth))
     return pv.met
 
 
+OBJECTIVES2 = ('f1_largest_fe_step_rad', 'f2_L3_to_L6_mm')  # stage 2's minimised objectives (problems.py)
+
+
+def _pick_fastest(pv: _Pivot) -> dict[str, Any]:
+    """Among the pivot's fitted candidates that meet the requirements and could be timed, the one
+    with the shortest double cycle (ties: G-C order) becomes pv.best; returns what the selection
+    records: GRA-C over them with the cycle as a further minimised objective column (its CRITIC
+    weight included), or why there was nothing to choose from."""
+    timed = [t for t in pv.tried if not t['failures'] and t.get('cycle_s') is not None]
+    if not timed:
+        return dict(fastest_fallback='no candidate that meets the requirements could be timed: the first '
+                                     'in G-C order is kept')
+    fastest = min(timed, key=lambda t: t['cycle_s'])  # min keeps the first of equals: G-C order
+    pv.best = pv.fitted[fastest['index']]
+    idx = [t['index'] for t in timed]
+    front = pv.plan.stage.front
+    F = np.column_stack([front.F[idx], [t['cycle_s'] for t in timed]])
+    g = gra_c(front.X[idx], F)
+    return dict(gra_c_with_cycle=dict(
+        objectives=[*OBJECTIVES2, 'cycle_s'], weights=g.weights.tolist(),
+        candidates=[dict(index=j, gc_index=float(e), cycle_s=t['cycle_s'])
+                    for j, e, t in zip(idx, g.gc_index, timed, strict=True)],
+        best=idx[g.best]))
+
+
 def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: splines.ProfileSettings,
                progress: ProgressFn | None = None, requirements: Requirements | None = None,
-               workers: int | None = None) -> SynthesisResult:
+               workers: int | None = None, selection: str = 'gra-c',
+               cycle_time: CycleTimeFn | None = None) -> SynthesisResult:
     """Both NSGA-II stages with GRA-C picks, profiles fitted and verified against the requirements.
 
     The paper picks stage 1 by GRA-C alone. But whether crank FE can turn evenly depends on the
@@ -276,18 +364,29 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: sp
     them: without the smoothness limit again where the requirements do not include it, else
     InfeasibleLayoutError.
 
+    selection: 'gra-c' takes the first stage-2 candidate in G-C order that meets every
+    requirement; 'fastest' fits every one of that pivot's candidates up to
+    Requirements.stage2_tries, times those that meet the requirements with cycle_time (a
+    mechanism's time-optimal double cycle, s) and takes the fastest (ties: G-C order).
+
     workers: processes for the screens, stage 2s and profile fits (default_workers()); the
     result is the same for any number.
     """
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {selection!r}")
+    if selection == 'fastest' and cycle_time is None:
+        raise ValueError("selection 'fastest' needs cycle_time: the function that times a mechanism's cycle")
     jobs = _Jobs(default_workers() if workers is None else workers)
     try:
-        return _synthesize(path, synth, profile_settings, progress, requirements, jobs)
+        timer = _Timer.make(cycle_time, jobs) if selection == 'fastest' else None
+        return _synthesize(path, synth, profile_settings, progress, requirements, jobs, timer)
     finally:
         jobs.close()
 
 
 def _synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: splines.ProfileSettings,
-                progress: ProgressFn | None, requirements: Requirements | None, jobs: _Jobs) -> SynthesisResult:
+                progress: ProgressFn | None, requirements: Requirements | None, jobs: _Jobs,
+                timer: _Timer | None = None) -> SynthesisResult:
     # The paper's smoothness figures are for a profile that never stops; with the stops that
     # vertical grasp and release need they are reported, not required.
     stops = profile_settings.stops
@@ -353,7 +452,7 @@ def _synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: s
             if isinstance(front2, Front) and front2.F.shape[0] > 0:
                 plan = _plan(path, s1_of[i], front2, synth, req)
                 for j in plan.order[:max(1, req.stage2_first_tries)]:
-                    args = _fit_args(path, s1_of[i], plan, j, profile_settings, req)
+                    args = _fit_args(path, s1_of[i], plan, j, profile_settings, req, timer)
                     jobs.ahead(('fit', i, j, synth), _fit_job, *args)
 
     # The first few stage-2 candidates (G-C order) of each pivot in turn, until one meets the
@@ -365,18 +464,26 @@ def _synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: s
     met = False
     for i in islice(stage1_order(), max(1, req.stage1_tries)):
         try:
-            pv = _start_pivot(path, s1_of[i], i, synth, profile_settings, req, progress, jobs)
+            pv = _start_pivot(path, s1_of[i], i, synth, profile_settings, req, progress, jobs, timer)
         except SynthesisError as exc:
             attempts.append(dict(index=i, gc_index=float(gc[i]), failures=[str(exc)]))
             continue
         pivots.append(pv)
         attempts.append(dict(index=i, gc_index=float(gc[i]), failures=[]))
-        met = _fit_candidates(pv, 0, n_first, path, synth, profile_settings, req, progress, jobs, idle=fits_ahead)
+        met = _fit_candidates(pv, 0, n_first, path, synth, profile_settings, req, progress, jobs, idle=fits_ahead,
+                              timer=timer)
         if met:
             break
     for pv in pivots if not met else []:
-        if _fit_candidates(pv, n_first, n_all, path, synth, profile_settings, req, progress, jobs):
+        if _fit_candidates(pv, n_first, n_all, path, synth, profile_settings, req, progress, jobs, timer=timer):
             break
+    fastest: dict[str, Any] = {}
+    met_pv = next((pv for pv in pivots if pv.met), None)
+    if timer is not None and met_pv is not None:
+        # 'fastest': the rest of the pivot's candidates too, each timed where it meets them all.
+        _fit_candidates(met_pv, len(met_pv.tried), n_all, path, synth, profile_settings, req, progress, jobs,
+                        timer=timer, until_met=False)
+        fastest = _pick_fastest(met_pv)
     result: dict[str, Any] | None = None
     i1 = first
     for pv in pivots:
@@ -396,7 +503,7 @@ def _synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: s
             # The limit is the paper's smoothness figure on its own path (Table 9): a preference
             # where the cell's requirements do not include it (a profile with stops). On another
             # path it may admit nothing; then the synthesis runs again without it, and says so.
-            res = _synthesize(path, replace(synth, vel_std_limit=None), profile_settings, progress, req, jobs)
+            res = _synthesize(path, replace(synth, vel_std_limit=None), profile_settings, progress, req, jobs, timer)
             sel = dict(res.metrics['selection'], vel_std_limit_lifted=dict(limit=synth.vel_std_limit, reason=why))
             return replace(res, metrics=dict(res.metrics, selection=sel))
         raise InfeasibleLayoutError(why)
@@ -406,7 +513,8 @@ def _synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: s
                    requirement_checks=requirement_checks(result['metrics'], req),
                    selection=dict(stage1=i1, stage1_gra_c=first, stage1_screen=screen, stage1_tried=attempts,
                                   stage2=result['index'], stage2_gra_c=result['stage'].gra.best,
-                                  stage2_tried=result['tried']))
+                                  stage2_tried=result['tried'],
+                                  criterion='gra-c' if timer is None else 'fastest', **fastest))
     st1 = StageResult(front=st1.front, gra=st1.gra, selected=i1)
     st2 = StageResult(front=result['stage'].front, gra=result['stage'].gra, selected=result['index'])
     return SynthesisResult(path=path, mechanism=result['mech'], branch_ab=s1.branch, branch_fe=result['branch'],

@@ -12,6 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# How the synthesis picks among the stage-2 candidates that meet every requirement: the first in
+# G-C order (the paper's GRA-C), or the one with the shortest time-optimal double cycle.
+SELECTIONS = ('gra-c', 'fastest')
+
 
 @dataclass(frozen=True)
 class GraCResult:
