@@ -196,7 +196,9 @@ def startup_key(req: CellRequest, mechanism_file: Path) -> str:
     """What the start-up profile depends on, hashed: the request, the mechanism, path and servo
     files, and the package's code that computes it (its version alone is not bumped by every
     change while it is developed). OSError for a file that cannot be read."""
-    h = hashlib.sha256(f'{STATE_VERSION}\n{json.dumps(asdict(req), sort_keys=True)}'.encode())
+    # The selection criterion picks among synthesised mechanisms: the shipped one's profile is the same.
+    fields = {k: v for k, v in asdict(req).items() if k != 'selection'}
+    h = hashlib.sha256(f'{STATE_VERSION}\n{json.dumps(fields, sort_keys=True)}'.encode())
     path_file = Path(req.geometry_file or req.points_file or default_points_file())
     servo_file = Path(req.servo_file) if req.servo_file else shipped_config('servo.yaml')
     package = Path(__file__).resolve().parents[1]

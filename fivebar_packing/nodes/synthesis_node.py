@@ -45,6 +45,7 @@ from ..motion.trajectory import JOINTS, LimitError
 from ..ros import params as prm
 from ..ros.messages import json_msg, profile_to_msg
 from ..ros.spin import run_node
+from ..synthesis.selection import SELECTIONS
 
 # Latched results: a late subscriber (the trajectory node after a restart, a monitor) must get
 # the current mechanism and profile at once, and only the newest one matters.
@@ -68,6 +69,7 @@ class SynthesisParams:
     max_velocity: float
     max_acceleration: float
     max_jerk: float
+    selection: str
     state_dir: str
     joint_names: tuple[str, ...]
 
@@ -76,7 +78,8 @@ class SynthesisParams:
             points_file=self.points_file, geometry_file=self.geometry_file, population=self.population,
             generations=self.generations, seed=self.seed,
             cycle_s=self.cycle_s, dwell_p_s=self.dwell_p_s, dwell_m_s=self.dwell_m_s, dwell_n_s=self.dwell_n_s,
-            max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk)
+            max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, max_jerk=self.max_jerk,
+            selection=self.selection)
 
 
 # Nice 10: a thread at nice 0 outweighs the worker about ten to one, so the nodes' own Python
@@ -153,6 +156,9 @@ class SynthesisNode(Node):
         prm.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
         prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
         prm.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
+        prm.str_param(self, 'selection', 'gra-c', "how the next resynthesis picks the mechanism among the stage-2 "
+                      "candidates that meet every requirement, one of: 'gra-c' (the first in G-C order) or "
+                      "'fastest' (the shortest time-optimal double cycle under the servo limits)")
         prm.str_param(self, 'state_dir', str(Path.home() / '.fivebar_packing'), 'folder of the last good result')
         prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -193,6 +199,8 @@ class SynthesisNode(Node):
                     path_from_geometry(p.value)  # the geometry must give a path, or the reason why not
                 elif p.name == 'state_dir' and not p.value:
                     raise ValueError('state_dir must not be empty')
+                elif p.name == 'selection' and p.value not in SELECTIONS:
+                    raise ValueError(f"must be one of {', '.join(SELECTIONS)}, got {p.value!r}")
             except (ValueError, PointsError, GeometryError) as exc:
                 return SetParametersResult(successful=False, reason=f'{p.name}: {exc}')
         new = {p.name: p.value for p in changes if p.name in ('points_file', 'geometry_file')}
@@ -219,7 +227,7 @@ class SynthesisNode(Node):
     def _read_parameters(self) -> None:
         v = prm.values(self, ['points_file', 'geometry_file', 'population', 'generations', 'seed', 'cycle_s',
                             'dwell_p_s', 'dwell_m_s', 'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk',
-                            'state_dir', 'joint_names'])
+                            'selection', 'state_dir', 'joint_names'])
         v['cycle_s'] = prm.parse_cycle(v['cycle_s'])
         v['joint_names'] = tuple(v['joint_names'])
         self.params = SynthesisParams(**v)

@@ -69,6 +69,29 @@ def test_bad_options_exit_2_with_one_line(capsys, argv, word):
     assert len(err) == 1 and word in err[0] and 'Traceback' not in err[0]
 
 
+def test_a_bad_select_exits_2_naming_the_choices(capsys):
+    assert main(['run', '--out', 'x', '--select', 'quickest']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and '--select' in err[0] and 'gra-c' in err[0] and 'fastest' in err[0]
+
+
+@pytest.mark.slow  # ten candidates fitted and timed
+def test_select_fastest_prints_its_candidates_and_its_throughput_is_the_selected_cycle(tmp_path, capsys):
+    out = tmp_path / 'out'
+    rc = main(['run', '--out', str(out), '--pop', '24', '--gens', '10', '--no-plots', '--select', 'fastest'])
+    doc = json.loads((out / 'result.json').read_text())
+    _rc_matches_requirements(rc, doc)
+    sel = doc['metrics']['selection']
+    assert sel['criterion'] == 'fastest'
+    chosen = next(t for t in sel['stage2_tried'] if t['index'] == sel['stage2'])
+    # The selection's timing is the one result.json's throughput reports for the mechanism.
+    assert doc['throughput']['cycle_s'] == pytest.approx(chosen['cycle_s'], rel=1e-9)
+    assert chosen['cycle_s'] == min(t['cycle_s'] for t in sel['stage2_tried'] if t.get('cycle_s') is not None)
+    text = capsys.readouterr().out
+    assert '--select fastest' in text and 'packages/min' in text and 'selected' in text
+    assert text.count('\n' + str(chosen['index']) + ' ') == 1  # a row per candidate
+
+
 def _csv(tmp_path, rows):
     f = tmp_path / 'pts.csv'
     f.write_text('\n'.join(['x,y,key'] + rows) + '\n')

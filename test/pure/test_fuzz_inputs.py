@@ -295,7 +295,7 @@ class _WouldSynthesize(BaseException):
     """Raised by the synthesis stub: the arguments got through every check of `run`."""
 
 
-def _stub_synthesize(path, synth, profile, progress=None):
+def _stub_synthesize(path, synth, profile, progress=None, selection='gra-c', cycle_time=None):
     raise _WouldSynthesize()
 
 
@@ -319,13 +319,13 @@ def _paths(d: Path) -> list[str]:
             str(d / 'points.txt'), '/nonexistent/x.csv', '/proc/no_such_dir/out', str(d / ('n' * 5000)), '', '-']
 
 
-RUN_OPTS = ['--out', '--points', '--seed', '--pop', '--gens', '--cycle-s', '--vel-std-limit', '--no-plots',
-            '--quiet']
+RUN_OPTS = ['--out', '--points', '--seed', '--pop', '--gens', '--cycle-s', '--vel-std-limit', '--select',
+            '--no-plots', '--quiet']
 EVAL_OPTS = ['--xA', '--yA', '--L3', '--L6', '--alpha', '--beta', '--points', '--json']
 OTHER_OPTS = ['-h', '--help', '--bogus', '--po', '--cyc', '--out=', '--pop=4', '--gens=1', '--', '-x']
 WORDS = ['run', 'evaluate', 'compare', 'bogus', '', ' ', 'none', 'None', 'nan', '-nan', 'inf', '-inf', '1e309',
          '-1e309', '0', '-0', '1', '4', '8', '-3', '0x10', '1_000', '1e6', '1e-320', '3600', '3600.0001', 'abc',
-         '12', '2', str(2**32), str(2**32 - 1), str(10**400), '1.5', '\t', 'é']
+         '12', '2', str(2**32), str(2**32 - 1), str(10**400), '1.5', '\t', 'é', 'gra-c', 'fastest', 'GRA-C']
 NUMBER_TEXT = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers().map(str),
                         st.integers(-10**30, 10**30).map(str))
 

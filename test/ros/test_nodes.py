@@ -57,11 +57,22 @@ def test_late_subscriber_gets_the_latched_profile_and_mechanism(harness, tmp_pat
     ('cycle_s', -3.0, 'cycle_s'),
     ('dwell_p_s', 20.0, 'dwell_p_s'),
     ('points_file', '/nonexistent/points.csv', 'no such points file'),
+    ('selection', 'quickest', 'selection: must be one of gra-c, fastest'),
+    ('selection', 'GRA-C', 'gra-c, fastest'),
 ])
 def test_out_of_range_parameters_are_refused_with_a_reason(harness, tmp_path, name, value, reason):
     node = _synthesis(harness, tmp_path)
     res = node.set_parameters([Parameter(name, value=value)])[0]
     assert not res.successful and reason in res.reason
+
+
+def test_selection_fastest_is_accepted_and_goes_into_the_next_request(harness, tmp_path):
+    node = _synthesis(harness, tmp_path)
+    assert node.params.request().selection == 'gra-c'
+    assert node.set_parameters([Parameter('selection', value='fastest')])[0].successful
+    assert node.params.selection == 'fastest' and node.params.request().selection == 'fastest'
+    assert not node.set_parameters([Parameter('selection', value='')])[0].successful
+    assert node.params.selection == 'fastest'  # a refusal keeps the value
 
 
 def test_cycle_auto_is_accepted(harness, tmp_path):
