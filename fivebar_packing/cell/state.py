@@ -97,6 +97,25 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     return profile
 
 
+# What of synthesis_node's parameters in config/packing_cell.yaml shapes the cell's cycle.
+_CELL_CYCLE_KEYS = ('dwell_p_s', 'dwell_m_s', 'dwell_n_s', 'max_velocity', 'max_acceleration', 'max_jerk')
+
+
+def shipped_cell_request(cell_file: Path | None = None) -> CellRequest:
+    """cycle_s: auto under the caps and dwells of the shipped cell (synthesis_node's parameters in
+    config/packing_cell.yaml, or cell_file), the nodes' defaults for whatever it leaves out."""
+    f = cell_file or shipped_config('packing_cell.yaml')
+    doc = yaml.safe_load(f.read_text()) or {}
+    params = (doc.get('/**/synthesis_node') or {}).get('ros__parameters') or {}
+    try:
+        given: dict[str, Any] = {k: float(params[k]) for k in _CELL_CYCLE_KEYS if k in params}
+        req = CellRequest(cycle_s=None, **given)
+        req.profile_settings(), req.limits  # both check their values
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f'{f}: synthesis_node parameters: {exc}') from None
+    return req
+
+
 @dataclass(frozen=True)
 class CycleTimer:
     """A mechanism's fastest cell cycle (cycle_s: auto under req's caps, dwells and servo; the

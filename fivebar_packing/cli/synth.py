@@ -27,7 +27,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from ..cell.state import CycleTimer, throughput_doc
+from ..cell.state import CycleTimer, shipped_cell_request, throughput_doc
 from ..linkage.kinematics import forward
 from ..linkage.layout import (
     GEOMETRY_FIELDS,
@@ -351,7 +351,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         with _Progress(args.quiet) as progress:
             # 'fastest' times each candidate as doc['throughput'] below times the selected one.
-            timer = CycleTimer(path) if args.select == 'fastest' else None
+            timer = CycleTimer(path, shipped_cell_request()) if args.select == 'fastest' else None
             res = synthesize(path, synth, profile, progress=progress, selection=args.select, cycle_time=timer)
     except InfeasibleLayoutError as exc:
         # Valid points that no mechanism of this kind can serve: what the user must change is
@@ -383,9 +383,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     doc['metrics']['paper_style'] = {k: paper_style[k] for k in ('rmse_mm', 'reversals', 'crank_at_paper_timing')}
     doc['comparison'] = comp
     doc['metrics']['synthesis_wall_s'] = elapsed
-    # What the selected mechanism gives in the cell: its fastest double cycle under the cell's
-    # caps, dwells and config/servo.yaml, the torques against the curve, and what binds where.
-    doc['throughput'] = throughput_doc(path, res.mechanism, res.branch_ab, res.branch_fe)
+    # What the selected mechanism gives in the cell: its fastest double cycle under the shipped
+    # cell's caps and dwells (config/packing_cell.yaml) and config/servo.yaml, the torques against
+    # the curve, and what binds where.
+    doc['throughput'] = throughput_doc(path, res.mechanism, res.branch_ab, res.branch_fe, shipped_cell_request())
     _atomic_write(out / 'result.json', json.dumps(doc, indent=1))
     if plotting is not None:
         plotting()
