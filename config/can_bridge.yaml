@@ -12,7 +12,7 @@
     crank_ab:                 # theta1, crank AB
       node_id: 1
       counts_per_rev: 10000   # encoder counts per motor turn
-      gear_ratio: 1.0         # motor turns per crank turn
+      gear_ratio: 10.0        # motor turns per crank turn (config/servo.yaml: the 10:1 planetary)
       direction: 1            # +1: counts grow with theta; -1: mounted the other way
       zero_offset: 0          # drive count at theta = 0 (from the calibration at the key point P)
       position_min: -1000000.0  # rad; the cranks turn fully, so no travel limit by default
@@ -20,14 +20,14 @@
     crank_fe:                 # theta5, crank FE
       node_id: 2
       counts_per_rev: 10000
-      gear_ratio: 1.0
+      gear_ratio: 10.0
       direction: 1
       zero_offset: 0
       position_min: -1000000.0
       position_max: 1000000.0
     max_velocity: 10.0        # rad/s: setpoints above never reach the bus (= trajectory_node's caps)
     max_acceleration: 150.0   # rad/s^2
-    quick_stop_deceleration: 150.0  # rad/s^2, written to 0x6085: as hard as the cycle's own braking
+    quick_stop_deceleration: 80.0  # rad/s^2, written to 0x6085: twice the moves' braking (move_max_acceleration)
     watchdog_s: 0.1           # no fresh setpoint for this long while following: fault, stop both
     following_error_limit: 0.2  # rad; also the drives' 0x6065 window
     heartbeat_period_s: 0.1   # drives' producer heartbeat (0x1017)

@@ -23,6 +23,8 @@
     max_velocity: 10.0       # refuse profiles beyond these; start/stop moves keep within them
     max_acceleration: 150.0
     max_jerk: 15000.0
+    move_max_acceleration: 40.0  # start, stop and resume moves: planned without the load model, so at caps
+    move_max_jerk: 5000.0        # where the servo has torque to spare anywhere on the path
     crate_rows: 2            # Table 1: 365 mm / 180 mm
     crate_layers: 5          # Table 1: 330 mm / 60 mm
     auto_start: true         # start cycling when a profile arrives (simulation); false on a real cell

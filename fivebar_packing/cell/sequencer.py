@@ -69,8 +69,12 @@ class _Segment:
 class CellSequencer:
     """Setpoints and cycle events of the packing cell over time."""
 
-    def __init__(self, limits: ServoLimits, crate: CrateConfig, initial: np.ndarray | None = None):
+    def __init__(self, limits: ServoLimits, crate: CrateConfig, initial: np.ndarray | None = None,
+                 move_limits: ServoLimits | None = None):
+        """limits: the profiles' caps; move_limits: the start, stop and resume moves' (ruckig plans
+        them without the load model; default: limits)."""
         self.limits = limits
+        self.move_limits = move_limits
         self.crate = crate
         p = np.zeros(2) if initial is None else np.asarray(initial, dtype=float)
         self.revision = 0  # counts changes of the plan: setpoints computed ahead hold while it stays
@@ -92,6 +96,10 @@ class CellSequencer:
     def _seg(self, seg: _Segment) -> None:
         self._segment = seg
         self.revision += 1
+
+    @property
+    def _move_limits(self) -> ServoLimits:
+        return self.move_limits or self.limits
 
     @property
     def cycles(self) -> int:
@@ -140,7 +148,7 @@ class CellSequencer:
             self.phase = Phase.HOLDING if self.phase != Phase.IDLE else Phase.IDLE
             return
         sp = self.setpoint(now)
-        mv = stop_from(sp.pos, sp.vel, sp.acc, self.limits)
+        mv = stop_from(sp.pos, sp.vel, sp.acc, self._move_limits)
         self._seg = _Segment(t0=now, kind='move', move=mv, then='hold')
         self.phase = Phase.STOPPING
 
@@ -171,7 +179,7 @@ class CellSequencer:
         # Aim at the copy of the start that lies nearest, whole turns apart.
         turns = np.round((p - start_p) / (2 * np.pi))
         offset = 2 * np.pi * turns
-        mv = move_to(p, v, a, start_p + offset, start_v, start_a, self.limits)
+        mv = move_to(p, v, a, start_p + offset, start_v, start_a, self._move_limits)
         self._seg = _Segment(t0=now, kind='move', move=mv, then='cycle', profile=prof, offset=offset)
 
     def setpoint(self, t: float) -> Setpoint:
@@ -285,7 +293,7 @@ class CellSequencer:
         and wait there for resume."""
         if np.abs(start.vel).max() > 1e-9:  # P is no stop point: brake first
             self._seg = _Segment(t0=t, kind='move', then='hold', move=stop_from(start.pos, start.vel, start.acc,
-                                                                               self.limits))
+                                                                               self._move_limits))
         else:
             self._seg = _Segment(t0=t, kind='hold', hold=start.pos)
         self.phase = Phase.PAUSED

@@ -232,13 +232,16 @@ class CanBridge:
     def now_ns(self) -> int:
         return self.driver.now_ns()
 
-    def step(self, periods: int = 1) -> None:
-        """Stepped clock only: run `periods` periods of the core."""
+    def step(self, periods: int = 1, late_ns: int = 0) -> None:
+        """Stepped clock only: run `periods` periods of the core, each woken late_ns after its
+        slot (0 <= late_ns < a period: a busy host; the targets are still the slot's)."""
         assert self.clock is not None, 'step() is for a bridge on a SteppedClock'
         period_ns = round(self.cfg.period * 1e9)
+        if not 0 <= late_ns < period_ns:
+            raise ValueError(f'late_ns must lie in [0, {period_ns}), got {late_ns}')
         for _ in range(periods):
             self.clock.now_ns += period_ns
-            self.core.step(self.clock.now_ns, self.clock.now_ns)
+            self.core.step(self.clock.now_ns + late_ns, self.clock.now_ns)
             self._dispatch()
         self._drain_log()
 

@@ -93,7 +93,8 @@ struct SimDrive::Impl {
   bool ferr_active = false;
   double ferr_since = 0.0;
   double t = 0.0;  // simulated time, s (advanced by the time between SYNCs)
-  int64_t last_sync_ns = -1;  // the last SYNC's bus time; -1: none since NMT start
+  int64_t anchor_ns = -1;  // the slot-0 time of the SYNC grid (its earliest arrival); -1: none yet
+  int64_t sync_k = 0;      // the last SYNC's slot on that grid
   double goal0 = 0.0;         // the last SYNC's goal (counts), where the target's ramp starts
   bool have_goal0 = false;    // false: not following at the last SYNC (the goal steps)
   uint64_t n_syncs = 0;
@@ -220,7 +221,7 @@ struct SimDrive::Impl {
     n_rpdo = read_pdo_maps(0x1400, 0x1600, rpdo);
     n_tpdo = read_pdo_maps(0x1800, 0x1A00, tpdo);
     dt = period();
-    last_sync_ns = -1;
+    anchor_ns = -1;
     have_goal0 = false;
     mode_op = static_cast<int>(od.get(0x6060, 0));
     qs_dec = static_cast<double>(od.get(0x6085, 0));
@@ -350,15 +351,35 @@ struct SimDrive::Impl {
 
   double csp_goal() const { return pos + static_cast<double>(wrap32(target - round_i(pos))); }
 
-  // The time the drive moves for at a SYNC at t_ns: since the last SYNC, as on a real axis. A
-  // late or skipped SYNC carries targets sampled that much later; moving for the nominal period
-  // instead would read as a step of the target, asking the load for a burst of torque that no
-  // real drive sees. The first SYNC, and the first after SYNC was lost (over 25 periods), move
-  // for one period.
+  // The SYNC slot of a SYNC at t_ns. The core sends SYNC on a grid of periods, late by less than
+  // a period or not at all (it skips a slot it missed), and samples the targets at the slot; so
+  // the slots since the last SYNC, counted from the grid's earliest arrival, are the time the
+  // targets moved on, whatever the jitter. -1: the first SYNC, or the first after SYNC was lost
+  // (over 25 periods): a new grid.
+  int64_t sync_slot(int64_t t_ns) const {
+    const double period_ns = dt * 1e9;
+    if (anchor_ns < 0 || !(period_ns > 0)) return -1;
+    const int64_t k = static_cast<int64_t>(std::floor(static_cast<double>(t_ns - anchor_ns) / period_ns + 0.05));
+    if (k - sync_k > 25) return -1;
+    return std::max(k, sync_k + 1);
+  }
+
+  // The time the drive moves for at that SYNC: the slots since the last one (a skipped slot is a
+  // target two periods on, over two periods); moving one period for it would read as a step of
+  // the target and ask the load for a burst of torque that no real drive sees.
   double sync_dt(int64_t t_ns) const {
-    const double h = static_cast<double>(t_ns - last_sync_ns) * 1e-9;
-    if (last_sync_ns < 0 || !(h > 0) || h > 25.0 * dt) return dt;
-    return std::max(h, 0.25 * dt);
+    const int64_t k = sync_slot(t_ns);
+    return k < 0 ? dt : static_cast<double>(k - sync_k) * dt;
+  }
+
+  void take_slot(int64_t t_ns) {
+    const int64_t k = sync_slot(t_ns);
+    if (k < 0) {
+      anchor_ns = t_ns, sync_k = 0;
+      return;
+    }
+    sync_k = k;
+    anchor_ns = std::min(anchor_ns, t_ns - static_cast<int64_t>(std::llround(static_cast<double>(k) * dt * 1e9)));
   }
 
   // The first-order lag's position and velocity after h seconds of the target moving linearly
@@ -380,7 +401,7 @@ struct SimDrive::Impl {
   void on_sync(int64_t t_ns, std::vector<Frame>& out) {
     ++n_syncs;
     const double h = sync_dt(t_ns);
-    last_sync_ns = t_ns;
+    take_slot(t_ns);
     t += h;
     const bool limited = imposed;
     imposed = false;

@@ -120,6 +120,8 @@ class TrajectoryParams:
     max_velocity: float
     max_acceleration: float
     max_jerk: float
+    move_max_acceleration: float
+    move_max_jerk: float
     crate_rows: int
     crate_layers: int
     auto_start: bool
@@ -130,6 +132,13 @@ class TrajectoryParams:
     @property
     def limits(self) -> ServoLimits:
         return ServoLimits(self.max_velocity, self.max_acceleration, self.max_jerk)
+
+    @property
+    def move_limits(self) -> ServoLimits:
+        """The start, stop and resume moves: planned without the load model, so within caps of
+        their own (the smaller of each pair)."""
+        return ServoLimits(self.max_velocity, min(self.move_max_acceleration, self.max_acceleration),
+                           min(self.move_max_jerk, self.max_jerk))
 
 
 @dataclass(frozen=True)
@@ -165,6 +174,10 @@ class TrajectoryNode(Node):
         prm.float_param(self, 'max_velocity', 6.0, 0.01, 200.0, 'servo velocity limit, rad/s')
         prm.float_param(self, 'max_acceleration', 40.0, 0.01, 1e4, 'servo acceleration limit, rad/s^2')
         prm.float_param(self, 'max_jerk', 5000.0, 0.1, 1e7, 'servo jerk limit, rad/s^3')
+        prm.float_param(self, 'move_max_acceleration', 40.0, 0.01, 1e4,
+                        'start/stop/resume moves: acceleration limit (at most max_acceleration), rad/s^2')
+        prm.float_param(self, 'move_max_jerk', 5000.0, 0.1, 1e7,
+                        'start/stop/resume moves: jerk limit (at most max_jerk), rad/s^3')
         prm.int_param(self, 'crate_rows', 2, 1, 100, 'package rows per crate column (Table 1: 2)')
         prm.int_param(self, 'crate_layers', 5, 1, 100, 'package layers per crate (Table 1: 5)')
         prm.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
@@ -177,7 +190,8 @@ class TrajectoryNode(Node):
         self.params = self._read_parameters()
 
         self._lock = threading.Lock()
-        self.seq = CellSequencer(self.params.limits, CrateConfig(self.params.crate_rows, self.params.crate_layers))
+        self.seq = CellSequencer(self.params.limits, CrateConfig(self.params.crate_rows, self.params.crate_layers),
+                                 move_limits=self.params.move_limits)
         self._feedback: tuple[np.ndarray, np.ndarray] | None = None
         self._feedback_at = -1.0  # monotonic time of the last feedback
         self._carrying = False  # a package in the suction cup (from pick:P to place:M/N)
@@ -253,7 +267,7 @@ class TrajectoryNode(Node):
 
     def _read_parameters(self) -> TrajectoryParams:
         v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'lookahead_stride', 'max_velocity', 'max_acceleration',
-                            'max_jerk', 'crate_rows', 'crate_layers', 'auto_start', 'joint_names', 'markers_rate_hz',
+                            'max_jerk', 'move_max_acceleration', 'move_max_jerk', 'crate_rows', 'crate_layers', 'auto_start', 'joint_names', 'markers_rate_hz',
                             'markers_frame'])
         v['joint_names'] = tuple(v['joint_names'])
         return TrajectoryParams(**v)
@@ -262,6 +276,7 @@ class TrajectoryNode(Node):
         self.params = self._read_parameters()
         with self._lock:
             self.seq.limits = self.params.limits
+            self.seq.move_limits = self.params.move_limits
             self.seq.crate = CrateConfig(self.params.crate_rows, self.params.crate_layers)
         self._set_markers_rate()
         self._rebuild_scene()

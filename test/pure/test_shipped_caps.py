@@ -30,8 +30,23 @@ def test_the_three_nodes_share_one_set_of_caps_in_every_shipped_file():
                              ('can_bridge.yaml', 'can_bridge_node', CAPS)]:
         p = params(file, node)
         assert {k: p[k] for k in keys} == {k: syn[k] for k in keys}, (file, node)
-    # a quick stop brakes at least as hard as the cycle itself
-    assert params('packing_cell.yaml', 'can_bridge_node')['quick_stop_deceleration'] >= syn['max_acceleration']
+    # the moves keep within the caps, and a quick stop brakes at least as hard as a stop move
+    for file in ('packing_cell.yaml', 'nodes.yaml'):
+        tr = params(file, 'trajectory_node')
+        assert tr['move_max_acceleration'] <= tr['max_acceleration'] and tr['move_max_jerk'] <= tr['max_jerk']
+    for file in ('packing_cell.yaml', 'can_bridge.yaml'):
+        assert params(file, 'can_bridge_node')['quick_stop_deceleration'] >= \
+            params('packing_cell.yaml', 'trajectory_node')['move_max_acceleration']
+
+
+def test_the_calibration_gear_is_the_servo_models():
+    """config/servo.yaml's gearbox is the drives' calibration too: with 1:1 the targets came in
+    counts ten times coarser than the motor's encoder gives, and each count's step asked the
+    simulated load for a burst of torque past the curve."""
+    gear = yaml.safe_load(shipped_config('servo.yaml').read_text())['servo']['gear_ratio']
+    for file in ('packing_cell.yaml', 'can_bridge.yaml'):
+        p = params(file, 'can_bridge_node')
+        assert p['crank_ab']['gear_ratio'] == p['crank_fe']['gear_ratio'] == gear, file
 
 
 def test_the_shipped_cell_packs_30_a_minute_within_the_servo_curve():

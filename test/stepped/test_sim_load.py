@@ -61,11 +61,12 @@ def shipped_cell() -> tuple[CycleProfile, SimSpec]:
 
 
 def run_cycle(profile: CycleProfile, sim: SimSpec, speed: float = 1.0,
-              late: Callable[[int], int] | None = None) -> tuple[CanBridge, float]:
+              late: Callable[[int], float] | None = None) -> tuple[CanBridge, float]:
     """Stream one double cycle of `profile` played `speed` times as fast to a bridge on simulated
-    drives; ends at the cycle's end or at a fault. late(k): periods the host misses before the
-    k-th SYNC (the loop then sends it that much later, its targets sampled then). Returns the
-    bridge and the largest following error seen (rad)."""
+    drives; ends at the cycle's end or at a fault. late(k): how late the host wakes for the k-th
+    SYNC, in periods: whole periods are slots the loop skips (the next one's targets sampled at
+    its slot), the fraction a wake that late in its slot. Returns the bridge and the largest
+    following error seen (rad)."""
     cfg = BridgeConfig(joints=JOINTS, eds=EDS, motor_rate_hz=RATE,
                        limits=JointLimits(max_velocity=30.0, max_acceleration=500.0))  # the core passes both profiles
     start = profile.sample(0.0)[0][:, 0]
@@ -77,13 +78,13 @@ def run_cycle(profile: CycleProfile, sim: SimSpec, speed: float = 1.0,
     k = 0
     while bridge.clock.now - t0 < profile.cycle_s / speed:
         k += 1
-        if late is not None:
-            bridge.clock.now_ns += late(k) * round(PERIOD * 1e9)
+        skip, frac = divmod(late(k), 1.0) if late is not None else (0.0, 0.0)
+        bridge.clock.now_ns += int(skip) * round(PERIOD * 1e9)
         tt = bridge.clock.now + 0.37 * PERIOD + np.arange(POINTS) * PERIOD
         pos, vel, acc = profile.sample(speed * (tt - t0))
         why = bridge.submit(SetpointWindow(tt, pos.T, speed * vel.T, speed**2 * acc.T))
         assert why == '', why
-        bridge.step()
+        bridge.step(late_ns=round(frac * PERIOD * 1e9))
         snap = bridge.poll()
         if bridge.state == BridgeState.FAULT:
             break
@@ -108,16 +109,18 @@ def test_the_default_profile_runs_a_double_cycle_within_the_torque_curve(cell):
 
 
 def test_at_the_shipped_caps_late_and_skipped_syncs_cost_no_following_error(shipped_cell):
-    """A busy host sends some SYNCs one to five periods late; their targets are sampled that
-    much later. The simulated drives move for the time that passed (as a real axis does), so
-    the torque and the lag stay what they are on time: before, each late SYNC read as a step of
-    the target, asked the load for a burst of torque past the curve, and at the shipped caps
-    ran the cell into a following-error fault."""
+    """A busy host wakes late for some SYNCs (by up to 0.9 of a period) and misses some slots
+    altogether (one to five periods, the next SYNC's targets sampled at its slot). The simulated
+    drives move for the slots that passed, the target interpolated linearly, so the torque and
+    the lag stay what they are on time: before, a skipped slot read as a step of the target,
+    asked the load for a burst of torque past the curve, and at the shipped caps ran the cell
+    into a following-error fault."""
     profile, sim = shipped_cell
     on_time, worst_on_time = run_cycle(profile, sim)
     assert on_time.state == BridgeState.FOLLOWING, on_time.reason
     on_time.close()
-    bridge, worst = run_cycle(profile, sim, late=lambda k: (k % 7 == 0) + (k % 50 == 0) * 2 + (k % 400 == 0) * 4)
+    bridge, worst = run_cycle(profile, sim, late=lambda k: (k % 7 == 0) + (k % 50 == 0) * 2 + (k % 400 == 0) * 4
+                              + (k % 3 == 0) * 0.9 + (k % 11 == 0) * 0.5)
     assert bridge.state == BridgeState.FOLLOWING, bridge.reason
     assert worst < 1.25 * worst_on_time + 0.002, (worst, worst_on_time)
     assert all(d.torque_limited_syncs == 0 for d in drives(bridge))
