@@ -29,7 +29,7 @@ from ..linkage.path import DesiredPath, PointsError, default_points_file, load_p
 from ..motion import splines
 from ..motion.fit import cycle_profile
 from ..motion.servo import DriveModel, drive_model
-from ..motion.timescale import packages_per_minute, throughput_report, time_optimal
+from ..motion.timescale import packages_per_minute, throughput_report, time_optimal_thermal
 from ..motion.trajectory import CycleEvent, CycleProfile, LimitError, ServoLimits, check_profile
 from ..synthesis.pipeline import profile_for_mechanism, synthesize
 from ..synthesis.problems import SynthesisError, SynthesisSettings
@@ -86,14 +86,17 @@ def _cell_profile(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe:
 
 
 def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: dict[str, Any]) -> CycleProfile:
-    """The cell profile retimed (auto: as fast as the caps and the drives' torque allow) and
+    """The cell profile retimed (auto: as fast as the caps and the drives' peak and RMS torque allow) and
     checked; metrics['drive'] gets its peak and RMS torques against the servo model."""
     drive = req.drive(mech)
+    scale = 1.0
     if req.cycle_s is None:
-        profile = time_optimal(profile, req.limits, drive=drive)
+        profile, scale = time_optimal_thermal(profile, req.limits, drive)
     check_profile(profile, req.limits)
     metrics['drive'] = dict(servo=drive.servo.name, **drive.torque_check(profile.t, profile.pos, profile.vel,
                                                                           profile.acc))
+    if scale < 1.0:  # the RMS torque bound: the peak torque planned with was scaled down this far
+        metrics['drive']['thermal_torque_scale'] = scale
     return profile
 
 

@@ -334,6 +334,53 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
     return _assemble(profile, pieces, samples)
 
 
+THERMAL_ROUNDS = 6  # bisection rounds on the peak-torque scale: the cycle to about 1 %
+
+
+def time_optimal_thermal(profile: CycleProfile, limits: ServoLimits, drive: DriveModel,
+                         samples: int = 1440) -> tuple[CycleProfile, float]:
+    """time_optimal, and where its RMS torque passes the continuous rating (the motor's heat: an
+    integral over the cycle, which toppra's pointwise constraints cannot take) the fastest
+    retiming whose usable peak torque is scaled down until it holds, by bisection on the scale.
+    Returns the profile and the scale (1.0: the peak curve less its margin bound alone).
+    LimitError where even a tenth of the usable torque leaves the RMS over the rating."""
+
+    def timed(scale: float) -> tuple[CycleProfile, bool]:
+        m = drive.servo.torque_margin
+        d = replace(drive, servo=replace(drive.servo, torque_margin=1.0 - scale * (1.0 - m)))
+        prof = time_optimal(profile, limits, samples=samples, drive=d)
+        check = drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)
+        return prof, bool(np.all(np.array(check['rms_use']) <= 1.0))
+
+    best, ok = timed(1.0)
+    if ok:
+        return best, 1.0
+    hi, lo = 1.0, 0.5  # hi fails; find a scale lo that holds
+    while True:
+        try:
+            prof, ok = timed(lo)
+        except LimitError as exc:  # too little torque to hold the linkage on the path at all
+            raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every '
+                             f'speed the drive can hold the linkage at ({exc})') from None
+        if ok:
+            best = prof
+            break
+        hi, lo = lo, lo / 2
+        if lo < 0.1:
+            rms = drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use']
+            raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at any speed '
+                             f'tried ({max(rms):.2f} of it with a tenth of the usable peak torque): gravity '
+                             'and the dwells alone heat the motor; a larger servo or a lighter load')
+    for _ in range(THERMAL_ROUNDS):
+        mid = 0.5 * (lo + hi)
+        prof, ok = timed(mid)
+        if ok:
+            best, lo = prof, mid
+        else:
+            hi = mid
+    return best, lo
+
+
 def time_optimal_bound(profile: CycleProfile, limits: ServoLimits, drive: DriveModel | None = None,
                        gridpoints: int = 4000) -> float:
     """The shortest double cycle (s, dwells included) under the velocity, acceleration and torque

@@ -114,3 +114,42 @@ def test_the_retiming_is_within_5_percent_of_the_jerk_free_bound(profile):
     bound = time_optimal_bound(profile, limits, drive)
     assert bound <= fast.cycle_s <= 1.05 * bound, (fast.cycle_s, bound)
     assert drive.torque_check(fast.t, fast.pos, fast.vel, fast.acc)['within']
+
+
+def _cool_servo(mech, continuous_nm):
+    from dataclasses import replace
+
+    from fivebar_packing.motion.servo import drive_model
+    d = drive_model(mech, CONFIG / 'servo.yaml')
+    return replace(d, servo=replace(d.servo, continuous_torque=((0.0, continuous_nm), (6000.0, continuous_nm))))
+
+
+@pytest.mark.slow
+def test_where_the_rms_torque_passes_the_continuous_rating_the_cycle_slows_until_it_holds(profile):
+    """The heat limit: an RMS over the cycle, which toppra's pointwise torque constraint cannot
+    take. A servo with two thirds of the default's continuous rating (the same peak curve) gets
+    the fastest cycle whose RMS torque is within it, a few percent from it."""
+    import yaml
+
+    from fivebar_packing.linkage.kinematics import mechanism_from_dict
+    from fivebar_packing.motion.timescale import time_optimal_thermal
+    from fivebar_packing.motion.trajectory import LimitError
+    mech = mechanism_from_dict(yaml.safe_load((CONFIG / 'paper_mechanism.yaml').read_text())['mechanism'])
+    limits = ServoLimits(max_velocity=12.0, max_acceleration=200.0, max_jerk=20000.0)
+    cool = _cool_servo(mech, 1.27 * 0.6)
+    fast = time_optimal(profile, limits, drive=cool)
+    hot = cool.torque_check(fast.t, fast.pos, fast.vel, fast.acc)
+    assert max(hot['rms_use']) > 1.05 and not hot['within']
+    held, scale = time_optimal_thermal(profile, limits, cool)
+    check_profile(held, limits)
+    report = cool.torque_check(held.t, held.pos, held.vel, held.acc)
+    assert report['within'], report
+    assert 0.9 < max(report['rms_use']) <= 1.0  # the fastest that holds, not just any slower one
+    assert held.cycle_s > fast.cycle_s and 0.1 <= scale < 1.0
+    # where the rating holds at once nothing changes
+    same, one = time_optimal_thermal(profile, limits, _cool_servo(mech, 1.27))
+    assert one == 1.0
+    np.testing.assert_array_equal(same.pos, time_optimal(profile, limits, drive=_cool_servo(mech, 1.27)).pos)
+    # a rating that gravity alone passes is refused, naming the servo and the rating
+    with pytest.raises(LimitError, match='RMS torque passes the continuous rating of .*SGM7J'):
+        time_optimal_thermal(profile, limits, _cool_servo(mech, 0.05))
