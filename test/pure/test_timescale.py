@@ -151,5 +151,5 @@ def test_where_the_rms_torque_passes_the_continuous_rating_the_cycle_slows_until
     assert one == 1.0
     np.testing.assert_array_equal(same.pos, time_optimal(profile, limits, drive=_cool_servo(mech, 1.27)).pos)
     # a rating that gravity alone passes is refused, naming the servo and the rating
-    with pytest.raises(LimitError, match='RMS torque passes the continuous rating of .*SGM7J'):
+    with pytest.raises(LimitError, match=r'RMS torque passes the continuous rating of .*SGM7J'):
         time_optimal_thermal(profile, limits, _cool_servo(mech, 0.05))
