@@ -6,9 +6,11 @@ import os
 # concurrent test runs must not see each other's nodes.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
-if (_worker := os.environ.get('PYTEST_XDIST_WORKER', '')).startswith('gw'):
-    # pytest-xdist's workers inherit the controller's domain: each takes one of its own
-    os.environ['ROS_DOMAIN_ID'] = str(1 + (int(os.environ['ROS_DOMAIN_ID']) + 1 + int(_worker[2:])) % 100)
+if os.environ.get('PYTEST_XDIST_WORKER', '').startswith('gw'):
+    # pytest-xdist's workers inherit the controller's domain: each takes one of its own residue
+    from support.domains import session_domain
+
+    os.environ['ROS_DOMAIN_ID'] = str(session_domain(int(os.environ['ROS_DOMAIN_ID'])))
 os.environ.setdefault('MPLBACKEND', 'Agg')
 
 from collections.abc import Iterator

@@ -31,6 +31,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from ..ros.test_nodes import LATCHED
 from ..support.rclpy_harness import STREAM_SLACK, interrupt_all, outside_client, ros_params, spin_for
 from ..support.setpoints import echo
+from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 PERIOD = 0.002
@@ -54,7 +55,7 @@ def _bridge_args(log):
 
 @pytest.fixture
 def cell(tmp_path):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 80), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(os.environ, ROS_DOMAIN_ID=process_domain(150, 80), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     log = tmp_path / 'can.log'
     bridge_args = _bridge_args(log)
     out = {name: open(tmp_path / f'{name}.out', 'w') for name in ('synthesis', 'trajectory', 'bridge', 'bridge2')}

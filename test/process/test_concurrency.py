@@ -20,6 +20,7 @@ from std_srvs.srv import Trigger
 from fivebar_packing.cli.probe import CellProbe
 
 from ..support.rclpy_harness import STREAM_SLACK, ros_params, stop_process
+from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 DOUBLE = ['pick:P', 'place:M', 'pick:P', 'place:N']
@@ -27,7 +28,7 @@ DOUBLE = ['pick:P', 'place:M', 'pick:P', 'place:N']
 
 @pytest.mark.slow
 def test_resynthesis_in_a_tight_loop_leaves_the_cycle_going(tmp_path, monkeypatch):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(110 + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(os.environ, ROS_DOMAIN_ID=process_domain(110), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])  # the probe in this process joins the cell's domain
     probe = CellProbe(watch_stream=False)
     answers = []

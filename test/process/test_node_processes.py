@@ -14,6 +14,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from ..support.rclpy_harness import interrupt_all, outside_client, spin_for
+from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
@@ -21,7 +22,7 @@ LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, relia
 
 @pytest.fixture
 def cell(tmp_path):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(os.environ, ROS_DOMAIN_ID=process_domain(100, 100), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     procs = []
     try:  # stopped (and their children: the synthesis worker) even when a start or the test fails
         for cmd in ([str(BIN / 'synthesis_node'), '--ros-args', '-p', f'state_dir:={tmp_path / "state"}',

@@ -25,6 +25,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..support.rclpy_harness import STREAM_SLACK, outside_client, process_tree, ros_params, spin_for, stop_process
 from ..support.setpoints import echo
+from support.domains import process_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -58,7 +59,7 @@ def _values(diags):
 
 @pytest.mark.slow
 def test_the_cell_is_on_this_host_only_and_a_second_commander_stops_nothing(tmp_path):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(70 + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(os.environ, ROS_DOMAIN_ID=process_domain(70), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     cell_out, second_out = tmp_path / 'cell.out', tmp_path / 'second.out'
     with outside_client(env['ROS_DOMAIN_ID']) as (node, ex):
         events, states, diags, stream = [], [], [], []

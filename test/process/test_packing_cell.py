@@ -26,13 +26,14 @@ from visualization_msgs.msg import MarkerArray
 from fivebar_packing.config import cell_dir
 
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
+from support.domains import process_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 
 
 def _env(tmp_path, offset):
-    return dict(os.environ, ROS_DOMAIN_ID=str(offset + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    return dict(os.environ, ROS_DOMAIN_ID=process_domain(offset), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
 
 
 def _cell_args(tmp_path):

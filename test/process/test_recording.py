@@ -31,6 +31,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
+from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 RECORD = [sys.executable, '-m', 'fivebar_packing.cli.record']
@@ -39,7 +40,7 @@ FSIZE_LIMIT = 300_000  # bytes: the "disk" of the full-disk recorder
 
 
 def _env(offset):
-    return dict(os.environ, ROS_DOMAIN_ID=str(offset + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    return dict(os.environ, ROS_DOMAIN_ID=process_domain(offset), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
 
 
 def _cell(tmp_path, *extra, cycles=3):

@@ -34,6 +34,7 @@ from fivebar_packing.motion.trajectory import ServoLimits
 
 from ..support.continuity import check_continuity
 from ..support.rclpy_harness import stop_process
+from support.domains import process_domain
 
 RATE = 500
 PERIOD = 1.0 / RATE
@@ -172,7 +173,7 @@ SOAK_CYCLES = 10
 
 @pytest.mark.slow
 def test_the_cell_for_ten_cycles_counts_every_package_and_stays_flat(tmp_path, monkeypatch):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(130 + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(os.environ, ROS_DOMAIN_ID=process_domain(130), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])  # the probe joins the cell's domain
     log, out_file = tmp_path / 'can.log', tmp_path / 'cell.out'
     probe = CellProbe(watch_stream=False)  # listening before the cell starts

@@ -23,6 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
+from support.domains import process_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = Path('/usr/bin/chromium')
@@ -32,7 +33,7 @@ COMMANDS = ('start', 'stop', 'resume', 'recover')
 
 def _env(offset, **more):
     env = {k: v for k, v in os.environ.items() if not k.startswith('FIVEBAR_WEB_TOKEN')}
-    return dict(env, ROS_DOMAIN_ID=str(offset + os.getpid() % 20), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+    return dict(env, ROS_DOMAIN_ID=process_domain(offset), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                 PYTHONPATH=str(ROOT), **more)
 
 
