@@ -8,7 +8,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
 if os.environ.get('PYTEST_XDIST_WORKER', '').startswith('gw'):
     # pytest-xdist's workers inherit the controller's domain: each takes one of its own residue
-    from support.domains import session_domain
+    from .support.domains import session_domain
 
     os.environ['ROS_DOMAIN_ID'] = str(session_domain(int(os.environ['ROS_DOMAIN_ID'])))
 os.environ.setdefault('MPLBACKEND', 'Agg')

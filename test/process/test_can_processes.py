@@ -29,9 +29,9 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..ros.test_nodes import LATCHED
+from ..support.domains import process_domain
 from ..support.rclpy_harness import STREAM_SLACK, interrupt_all, outside_client, ros_params, spin_for
 from ..support.setpoints import echo
-from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 PERIOD = 0.002

@@ -19,8 +19,8 @@ from std_srvs.srv import Trigger
 
 from fivebar_packing.cli.probe import CellProbe
 
+from ..support.domains import process_domain
 from ..support.rclpy_harness import STREAM_SLACK, ros_params, stop_process
-from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 DOUBLE = ['pick:P', 'place:M', 'pick:P', 'place:N']

@@ -13,8 +13,8 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from ..support.domains import process_domain
 from ..support.rclpy_harness import interrupt_all, outside_client, spin_for
-from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)

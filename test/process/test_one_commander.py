@@ -23,9 +23,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
+from ..support.domains import process_domain
 from ..support.rclpy_harness import STREAM_SLACK, outside_client, process_tree, ros_params, spin_for, stop_process
 from ..support.setpoints import echo
-from support.domains import process_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 

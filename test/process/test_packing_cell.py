@@ -25,8 +25,8 @@ from visualization_msgs.msg import MarkerArray
 
 from fivebar_packing.config import cell_dir
 
+from ..support.domains import process_domain
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
-from support.domains import process_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent

@@ -30,8 +30,8 @@ from rosbags.typesys import Stores, get_typestore
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
+from ..support.domains import process_domain
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
-from support.domains import process_domain
 
 BIN = Path(sys.executable).parent
 RECORD = [sys.executable, '-m', 'fivebar_packing.cli.record']

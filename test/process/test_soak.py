@@ -33,8 +33,8 @@ from fivebar_packing.drives.setpoints import JointCalibration, JointLimits, Setp
 from fivebar_packing.motion.trajectory import ServoLimits
 
 from ..support.continuity import check_continuity
+from ..support.domains import process_domain
 from ..support.rclpy_harness import stop_process
-from support.domains import process_domain
 
 RATE = 500
 PERIOD = 1.0 / RATE

@@ -22,8 +22,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ..support.domains import process_domain
 from ..support.rclpy_harness import outside_client, spin_for, stop_process
-from support.domains import process_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = Path('/usr/bin/chromium')
