@@ -267,8 +267,8 @@ class TrajectoryNode(Node):
 
     def _read_parameters(self) -> TrajectoryParams:
         v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'lookahead_stride', 'max_velocity', 'max_acceleration',
-                            'max_jerk', 'move_max_acceleration', 'move_max_jerk', 'crate_rows', 'crate_layers', 'auto_start', 'joint_names', 'markers_rate_hz',
-                            'markers_frame'])
+                            'max_jerk', 'move_max_acceleration', 'move_max_jerk', 'crate_rows', 'crate_layers',
+                            'auto_start', 'joint_names', 'markers_rate_hz', 'markers_frame'])
         v['joint_names'] = tuple(v['joint_names'])
         return TrajectoryParams(**v)
 
