@@ -95,8 +95,8 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     check_profile(profile, req.limits)
     metrics['drive'] = dict(servo=drive.servo.name, **drive.torque_check(profile.t, profile.pos, profile.vel,
                                                                           profile.acc))
-    if scale < 1.0:  # the RMS torque bound: the peak torque planned with was scaled down this far
-        metrics['drive']['thermal_torque_scale'] = scale
+    if scale < 1.0:  # the RMS torque binds: the caps were scaled down as a clock this much slower would
+        metrics['drive']['thermal_time_scale'] = scale
     return profile
 
 

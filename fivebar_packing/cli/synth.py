@@ -301,7 +301,9 @@ def _throughput_line(tp: dict[str, Any]) -> str:
     binds = ', '.join(f'{k} {100 * v:.0f} %' for k, v in tp['binding'].items() if v >= 0.005) or 'none'
     return (f"cell cycle (auto, {tp['servo']}): {tp['cycle_s']:.2f} s, {tp['packages_per_minute']:.1f} packages a "
             f"minute; peak torque {100 * max(tq['peak_use']):.0f} % of the usable curve, RMS "
-            f"{100 * max(tq['rms_use']):.0f} % of continuous; at >= 90 % of a limit: {binds} of the moving time")
+            f"{100 * max(tq['rms_use']):.0f} % of continuous; at >= 90 % of a limit: {binds} of the moving time"
+            + ('; the RMS torque binds (slowed until within the continuous rating)'
+               if tp.get('thermal', {}).get('binds') else ''))
 
 
 def _fastest_table(sel: dict[str, Any]) -> str:

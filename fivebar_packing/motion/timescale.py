@@ -334,43 +334,40 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
     return _assemble(profile, pieces, samples)
 
 
-THERMAL_ROUNDS = 6  # bisection rounds on the peak-torque scale: the cycle to about 1 %
+THERMAL_ROUNDS = 6  # bisection rounds on the caps' time scale: the cycle to about 1 %
 
 
 def time_optimal_thermal(profile: CycleProfile, limits: ServoLimits, drive: DriveModel,
                          samples: int = 1440) -> tuple[CycleProfile, float]:
     """time_optimal, and where its RMS torque passes the continuous rating (the motor's heat: an
     integral over the cycle, which toppra's pointwise constraints cannot take) the fastest
-    retiming whose usable peak torque is scaled down until it holds, by bisection on the scale.
-    Returns the profile and the scale (1.0: the peak curve less its margin bound alone).
-    LimitError where even a tenth of the usable torque leaves the RMS over the rating."""
+    retiming under caps scaled down as a slower clock would (velocity s, acceleration s^2, jerk
+    s^3) whose RMS torque holds, by bisection on s. Returns the profile and s (1.0: the caps and
+    the peak curve bind alone). LimitError where even an eighth of the speed leaves the RMS over
+    the rating (gravity and the dwells alone heat the motor)."""
 
     def timed(scale: float) -> tuple[CycleProfile, bool]:
-        m = drive.servo.torque_margin
-        d = replace(drive, servo=replace(drive.servo, torque_margin=1.0 - scale * (1.0 - m)))
-        prof = time_optimal(profile, limits, samples=samples, drive=d)
-        check = drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)
-        return prof, bool(np.all(np.array(check['rms_use']) <= 1.0))
+        caps = ServoLimits(limits.max_velocity * scale, limits.max_acceleration * scale**2,
+                           limits.max_jerk * scale**3)
+        prof = time_optimal(profile, caps, samples=samples, drive=drive)
+        return prof, bool(np.all(np.array(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use'])
+                                 <= 1.0))
 
     best, ok = timed(1.0)
     if ok:
         return best, 1.0
-    hi, lo = 1.0, 0.5  # hi fails; find a scale lo that holds
+    hi, lo = 1.0, 0.5  # hi: the RMS over; lo: to be found where it holds
     while True:
-        try:
-            prof, ok = timed(lo)
-        except LimitError as exc:  # too little torque to hold the linkage on the path at all
-            raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every '
-                             f'speed the drive can hold the linkage at ({exc})') from None
+        prof, ok = timed(lo)
         if ok:
             best = prof
             break
         hi, lo = lo, lo / 2
-        if lo < 0.1:
-            rms = drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use']
-            raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at any speed '
-                             f'tried ({max(rms):.2f} of it with a tenth of the usable peak torque): gravity '
-                             'and the dwells alone heat the motor; a larger servo or a lighter load')
+        if lo < 1 / 8:
+            rms = max(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use'])
+            raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every speed '
+                             f'tried ({rms:.2f} of it at an eighth of the caps\' speed): gravity and the dwells '
+                             'alone heat the motor; a larger servo or a lighter load')
     for _ in range(THERMAL_ROUNDS):
         mid = 0.5 * (lo + hi)
         prof, ok = timed(mid)
@@ -469,9 +466,12 @@ def throughput_report(profile: CycleProfile, limits: ServoLimits, drive: DriveMo
         if span.any():
             shares = {k: float(b[span].mean()) for k, b in binds.items()}
             where[name] = {k: v for k, v in shares.items() if v > 0}
+    torques = drive.torque_check(profile.t, profile.pos, profile.vel, profile.acc)
     return dict(cycle_s=profile.cycle_s, packages_per_minute=packages_per_minute(profile), servo=drive.servo.name,
                 limits=dict(max_velocity=limits.max_velocity, max_acceleration=limits.max_acceleration,
                             max_jerk=limits.max_jerk, torque_margin=drive.servo.torque_margin),
-                torques=drive.torque_check(profile.t, profile.pos, profile.vel, profile.acc),
+                torques=torques,
+                # the heat: an RMS over the whole cycle, so it binds the cycle or not
+                thermal=dict(binds=bool(max(torques['rms_use']) >= BINDING_USE)),
                 binding={k: float(b[moving].mean()) if moving.any() else 0.0 for k, b in binds.items()},
                 binding_where=where)

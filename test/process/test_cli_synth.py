@@ -183,7 +183,8 @@ def test_quick_run_writes_result_json_and_plots(tmp_path):
     assert max(tp['torques']['peak_use']) <= 1.0 + 1e-6 and len(tp['torques']['rms_use']) == 2
     assert set(tp['binding']) == {'velocity', 'acceleration', 'jerk', 'torque'}
     assert set(tp['binding_where']) == {'P->M', 'M->P', 'P->N', 'N->P'}
-    assert max(tp['binding'].values()) > 0.1  # the fastest cycle leans on some limit
+    # the fastest cycle leans on some limit: a cap or the peak curve somewhere, or the motor's heat
+    assert max(tp['binding'].values()) > 0.1 or tp['thermal']['binds'], tp
 
 
 def _independent_check(doc):
