@@ -89,14 +89,14 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     """The cell profile retimed (auto: as fast as the caps and the drives' peak and RMS torque allow) and
     checked; metrics['drive'] gets its peak and RMS torques against the servo model."""
     drive = req.drive(mech)
-    scale = 1.0
+    thermal: dict[str, Any] = {}
     if req.cycle_s is None:
-        profile, scale = time_optimal_thermal(profile, req.limits, drive)
+        profile, thermal = time_optimal_thermal(profile, req.limits, drive)
     check_profile(profile, req.limits)
     metrics['drive'] = dict(servo=drive.servo.name, **drive.torque_check(profile.t, profile.pos, profile.vel,
                                                                           profile.acc))
-    if scale < 1.0:  # the RMS torque binds: the caps were scaled down as a clock this much slower would
-        metrics['drive']['thermal_time_scale'] = scale
+    if thermal:  # the RMS torque binds: what was scaled down, and how far
+        metrics['drive']['thermal'] = thermal
     return profile
 
 

@@ -24,6 +24,7 @@ at rest, it is exact.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -334,48 +335,78 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
     return _assemble(profile, pieces, samples)
 
 
-THERMAL_ROUNDS = 6  # bisection rounds on the caps' time scale: the cycle to about 1 %
+THERMAL_ROUNDS = 6  # bisection rounds on a scale: the cycle to about 1 %
+THERMAL_SEARCH = 8  # halvings to find a scale that holds
+
+
+def _largest_holding(timed: Callable[[float], tuple[CycleProfile, bool]]) -> tuple[CycleProfile, float] | None:
+    """The largest scale s in (0, 1) whose timing holds (timed(1.0) does not): any one first,
+    halving between the scales too small to time at all (LimitError) and those that do not hold,
+    then THERMAL_ROUNDS of bisection. None when no scale tried holds."""
+    floor, hi = 0.0, 1.0
+    found: tuple[CycleProfile, float] | None = None
+    for _ in range(THERMAL_SEARCH):
+        mid = 0.5 * (floor + hi)
+        try:
+            prof, ok = timed(mid)
+        except LimitError:
+            floor = mid
+            continue
+        if ok:
+            found = (prof, mid)
+            break
+        hi = mid
+    if found is None:
+        return None
+    for _ in range(THERMAL_ROUNDS):
+        mid = 0.5 * (found[1] + hi)
+        try:
+            prof, ok = timed(mid)
+        except LimitError:
+            ok = False
+        if ok:
+            found = (prof, mid)
+        else:
+            hi = mid
+    return found
 
 
 def time_optimal_thermal(profile: CycleProfile, limits: ServoLimits, drive: DriveModel,
-                         samples: int = 1440) -> tuple[CycleProfile, float]:
+                         samples: int = 1440) -> tuple[CycleProfile, dict[str, Any]]:
     """time_optimal, and where its RMS torque passes the continuous rating (the motor's heat: an
     integral over the cycle, which toppra's pointwise constraints cannot take) the fastest
-    retiming under caps scaled down as a slower clock would (velocity s, acceleration s^2, jerk
-    s^3) whose RMS torque holds, by bisection on s. Returns the profile and s (1.0: the caps and
-    the peak curve bind alone). LimitError where even an eighth of the speed leaves the RMS over
-    the rating (gravity and the dwells alone heat the motor)."""
+    retiming that holds it, by bisection: on the usable peak torque first (the accelerations
+    lowered where the torque is spent, the speeds kept), else, where the linkage needs nearly all
+    of its peak just to be held, on the caps as a slower clock would scale them (velocity s,
+    acceleration s^2, jerk s^3). Returns the profile and {} or {'knob': 'torque' | 'clock',
+    'scale': s}. LimitError where neither holds (gravity and the dwells alone heat the motor)."""
 
-    def timed(scale: float) -> tuple[CycleProfile, bool]:
+    def rms_ok(prof: CycleProfile) -> bool:
+        return bool(np.all(np.array(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use']) <= 1.0))
+
+    def by_torque(scale: float) -> tuple[CycleProfile, bool]:
+        m = drive.servo.torque_margin
+        d = replace(drive, servo=replace(drive.servo, torque_margin=1.0 - scale * (1.0 - m)))
+        prof = time_optimal(profile, limits, samples=samples, drive=d)
+        return prof, rms_ok(prof)
+
+    def by_clock(scale: float) -> tuple[CycleProfile, bool]:
         caps = ServoLimits(limits.max_velocity * scale, limits.max_acceleration * scale**2,
                            limits.max_jerk * scale**3)
         prof = time_optimal(profile, caps, samples=samples, drive=drive)
-        return prof, bool(np.all(np.array(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use'])
-                                 <= 1.0))
+        return prof, rms_ok(prof)
 
-    best, ok = timed(1.0)
-    if ok:
-        return best, 1.0
-    hi, lo = 1.0, 0.5  # hi: the RMS over; lo: to be found where it holds
-    while True:
-        prof, ok = timed(lo)
-        if ok:
-            best = prof
-            break
-        hi, lo = lo, lo / 2
-        if lo < 1 / 8:
-            rms = max(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use'])
-            raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every speed '
-                             f'tried ({rms:.2f} of it at an eighth of the caps\' speed): gravity and the dwells '
-                             'alone heat the motor; a larger servo or a lighter load')
-    for _ in range(THERMAL_ROUNDS):
-        mid = 0.5 * (lo + hi)
-        prof, ok = timed(mid)
-        if ok:
-            best, lo = prof, mid
-        else:
-            hi = mid
-    return best, lo
+    fast = time_optimal(profile, limits, samples=samples, drive=drive)
+    if rms_ok(fast):
+        return fast, {}
+    for knob, timed in (('torque', by_torque), ('clock', by_clock)):
+        found = _largest_holding(timed)
+        if found is not None:
+            return found[0], dict(knob=knob, scale=found[1])
+    rms = max(drive.torque_check(fast.t, fast.pos, fast.vel, fast.acc)['rms_use'])
+    raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every speed tried '
+                     f'({rms:.2f} of it at the fastest): gravity and the dwells alone heat the motor; a larger '
+                     'servo or a lighter load')
 
 
 def time_optimal_bound(profile: CycleProfile, limits: ServoLimits, drive: DriveModel | None = None,

@@ -140,15 +140,15 @@ def test_where_the_rms_torque_passes_the_continuous_rating_the_cycle_slows_until
     fast = time_optimal(profile, limits, drive=cool)
     hot = cool.torque_check(fast.t, fast.pos, fast.vel, fast.acc)
     assert max(hot['rms_use']) > 1.05 and not hot['within']
-    held, scale = time_optimal_thermal(profile, limits, cool)
+    held, how = time_optimal_thermal(profile, limits, cool)
     check_profile(held, limits)
     report = cool.torque_check(held.t, held.pos, held.vel, held.acc)
     assert report['within'], report
     assert 0.9 < max(report['rms_use']) <= 1.0  # the fastest that holds, not just any slower one
-    assert held.cycle_s > fast.cycle_s and 1 / 8 <= scale < 1.0
+    assert held.cycle_s > fast.cycle_s and how['knob'] in ('torque', 'clock') and 0 < how['scale'] < 1.0
     # where the rating holds at once nothing changes
-    same, one = time_optimal_thermal(profile, limits, _cool_servo(mech, 1.27))
-    assert one == 1.0
+    same, none = time_optimal_thermal(profile, limits, _cool_servo(mech, 1.27))
+    assert none == {}
     np.testing.assert_array_equal(same.pos, time_optimal(profile, limits, drive=_cool_servo(mech, 1.27)).pos)
     # a rating that gravity alone passes is refused, naming the servo and the rating
     with pytest.raises(LimitError, match=r'RMS torque passes the continuous rating of .*SGM7J.* at every speed tried'):
