@@ -335,18 +335,20 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
     return _assemble(profile, pieces, samples)
 
 
-THERMAL_ROUNDS = 6  # bisection rounds on a scale: the cycle to about 1 %
-THERMAL_SEARCH = 8  # halvings to find a scale that holds
+THERMAL_ROUNDS = 4  # bisection rounds on a scale, from the first that holds: the cycle to a few percent
+THERMAL_SEARCH = 6  # tries to find a scale that holds (a guess, then halving)
 
 
-def _largest_holding(timed: Callable[[float], tuple[CycleProfile, bool]]) -> tuple[CycleProfile, float] | None:
+def _largest_holding(timed: Callable[[float], tuple[CycleProfile, bool]],
+                     first: float) -> tuple[CycleProfile, float] | None:
     """The largest scale s in (0, 1) whose timing holds (timed(1.0) does not): any one first,
-    halving between the scales too small to time at all (LimitError) and those that do not hold,
-    then THERMAL_ROUNDS of bisection. None when no scale tried holds."""
+    from the guess `first`, then halving between the scales too small to time at all
+    (LimitError) and those that do not hold; then THERMAL_ROUNDS of bisection. None when no
+    scale tried holds."""
     floor, hi = 0.0, 1.0
     found: tuple[CycleProfile, float] | None = None
-    for _ in range(THERMAL_SEARCH):
-        mid = 0.5 * (floor + hi)
+    for k in range(THERMAL_SEARCH):
+        mid = min(max(first, 0.05), 0.98) if k == 0 else 0.5 * (floor + hi)
         try:
             prof, ok = timed(mid)
         except LimitError:
@@ -399,13 +401,14 @@ def time_optimal_thermal(profile: CycleProfile, limits: ServoLimits, drive: Driv
     fast = time_optimal(profile, limits, samples=samples, drive=drive)
     if rms_ok(fast):
         return fast, {}
-    for knob, timed in (('torque', by_torque), ('clock', by_clock)):
-        found = _largest_holding(timed)
+    over = max(drive.torque_check(fast.t, fast.pos, fast.vel, fast.acc)['rms_use'])
+    # first guesses: the RMS as if it scaled with the usable torque, or with the square of the clock
+    for knob, timed, first in (('torque', by_torque, 0.98 / over), ('clock', by_clock, (0.98 / over) ** 0.5)):
+        found = _largest_holding(timed, first)
         if found is not None:
             return found[0], dict(knob=knob, scale=found[1])
-    rms = max(drive.torque_check(fast.t, fast.pos, fast.vel, fast.acc)['rms_use'])
     raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every speed tried '
-                     f'({rms:.2f} of it at the fastest): gravity and the dwells alone heat the motor; a larger '
+                     f'({over:.2f} of it at the fastest): gravity and the dwells alone heat the motor; a larger '
                      'servo or a lighter load')
 
 
