@@ -92,7 +92,7 @@ struct SimDrive::Impl {
   int64_t target = 0;
   bool ferr_active = false;
   double ferr_since = 0.0;
-  double t = 0.0;  // simulated time, s (advanced by the time between SYNCs)
+  double t = 0.0;  // simulated time, s (advanced by the SYNC slots that passed)
   int64_t anchor_ns = -1;  // the slot-0 time of the SYNC grid (its earliest arrival); -1: none yet
   int64_t sync_k = 0;      // the last SYNC's slot on that grid
   double goal0 = 0.0;         // the last SYNC's goal (counts), where the target's ramp starts

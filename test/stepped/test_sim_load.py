@@ -16,10 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 import fivebar_packing._motor_core as mc
-from fivebar_packing.cell.state import CellRequest, doc_mechanism, doc_profile, paper_state
+from fivebar_packing.cell.state import CellRequest, doc_mechanism, doc_profile, paper_state, shipped_cell_request
 from fivebar_packing.config import shipped_config
 from fivebar_packing.drives.bridge import BridgeConfig, BridgeState, CanBridge, SimSpec, SteppedClock, sim_spec
 from fivebar_packing.drives.setpoints import JointCalibration, JointLimits, SetpointWindow
@@ -55,9 +54,7 @@ def cell() -> tuple[CycleProfile, SimSpec]:
 @pytest.fixture(scope='module')
 def shipped_cell() -> tuple[CycleProfile, SimSpec]:
     """Under the caps of config/packing_cell.yaml, where the torque curve binds."""
-    caps = yaml.safe_load(shipped_config('packing_cell.yaml').read_text())['/**/synthesis_node']['ros__parameters']
-    return paper_cell(CellRequest(cycle_s=None, **{k: float(caps[k]) for k in
-                                                   ('max_velocity', 'max_acceleration', 'max_jerk')}))
+    return paper_cell(shipped_cell_request())
 
 
 def run_cycle(profile: CycleProfile, sim: SimSpec, speed: float = 1.0,
