@@ -335,41 +335,62 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
     return _assemble(profile, pieces, samples)
 
 
-THERMAL_ROUNDS = 4  # bisection rounds on a scale, from the first that holds: the cycle to a few percent
-THERMAL_SEARCH = 6  # tries to find a scale that holds (a guess, then halving)
+THERMAL_TOL = 0.01  # a holding timing within 1 % of the rating ends the search: the cycle to about 1 %
+THERMAL_TRIES = 6  # timings per knob, the first guess included
+# The least scale tried per knob: below a twentieth of the usable torque the linkage is not
+# held; at a quarter of the clock the cycle is four times the fastest, and slower timings
+# take ever longer to plan for a cell nobody wants.
+THERMAL_LEAST = dict(torque=0.05, clock=0.25)
 
 
-def _largest_holding(timed: Callable[[float], tuple[CycleProfile, bool]],
-                     first: float) -> tuple[CycleProfile, float] | None:
-    """The largest scale s in (0, 1) whose timing holds (timed(1.0) does not): any one first,
-    from the guess `first`, then halving between the scales too small to time at all
-    (LimitError) and those that do not hold; then THERMAL_ROUNDS of bisection. None when no
-    scale tried holds."""
-    floor, hi = 0.0, 1.0
+def _next_scale(floor: float, fails: list[tuple[float, float]], held: tuple[float, float] | None) -> float:
+    """Where to time next: the RMS use, nearly linear in either scale, interpolated (or, before
+    any scale held, extrapolated from the two smallest that did not) to just under the rating,
+    kept inside the bracket; halving where that line says nothing."""
+    target = 1.0 - THERMAL_TOL / 2
+    hi, r_hi = min(fails)
+    if held is not None:
+        lo, r_lo = held
+        s = lo + (target - r_lo) * (hi - lo) / (r_hi - r_lo)
+        return float(np.clip(s, lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo)))
+    if len(fails) >= 2:
+        s1, r1 = sorted(fails)[1]
+        slope = (r1 - r_hi) / (s1 - hi)
+        if slope > 0:
+            s = hi - (r_hi - target) / slope
+            if floor < s < hi:
+                return max(s, 0.5 * (floor + hi))
+    return 0.5 * (floor + hi)
+
+
+def _largest_holding(timed: Callable[[float], tuple[CycleProfile, float]], over: float, first: float,
+                     least: float) -> tuple[CycleProfile, float] | None:
+    """The largest scale s in [least, 1) whose timing holds (timed(s)'s RMS use <= 1; at s = 1
+    it is `over` > 1): from the guess `first`, a safeguarded secant on the RMS use (_next_scale)
+    until a holding timing is within THERMAL_TOL of the rating or the bracket within 1 % of the
+    scale. Scales too small to time at all (LimitError) raise the floor. None when none tried
+    holds."""
+    floor = 0.0
+    fails: list[tuple[float, float]] = [(1.0, over)]
+    held: tuple[float, float] | None = None
     found: tuple[CycleProfile, float] | None = None
-    for k in range(THERMAL_SEARCH):
-        mid = min(max(first, 0.05), 0.98) if k == 0 else 0.5 * (floor + hi)
+    s = min(max(first, least), 0.98)
+    for _ in range(THERMAL_TRIES):
         try:
-            prof, ok = timed(mid)
+            prof, use = timed(s)
         except LimitError:
-            floor = mid
-            continue
-        if ok:
-            found = (prof, mid)
-            break
-        hi = mid
-    if found is None:
-        return None
-    for _ in range(THERMAL_ROUNDS):
-        mid = 0.5 * (found[1] + hi)
-        try:
-            prof, ok = timed(mid)
-        except LimitError:
-            ok = False
-        if ok:
-            found = (prof, mid)
+            floor = s
         else:
-            hi = mid
+            if use <= 1.0:
+                held, found = (s, use), (prof, s)
+            else:
+                fails.append((s, use))
+        hi = min(fails)[0]
+        if held is not None and (held[1] >= 1.0 - THERMAL_TOL or hi - held[0] <= 0.01 * hi):
+            break
+        if held is None and max(floor, hi) <= least:  # the least scale tried and nothing held
+            break
+        s = max(_next_scale(floor, fails, held), least)
     return found
 
 
@@ -377,39 +398,40 @@ def time_optimal_thermal(profile: CycleProfile, limits: ServoLimits, drive: Driv
                          samples: int = 1440) -> tuple[CycleProfile, dict[str, Any]]:
     """time_optimal, and where its RMS torque passes the continuous rating (the motor's heat: an
     integral over the cycle, which toppra's pointwise constraints cannot take) the fastest
-    retiming that holds it, by bisection: on the usable peak torque first (the accelerations
+    retiming that holds it (to about 1 %, _largest_holding): on the usable peak torque first (the accelerations
     lowered where the torque is spent, the speeds kept), else, where the linkage needs nearly all
     of its peak just to be held, on the caps as a slower clock would scale them (velocity s,
     acceleration s^2, jerk s^3). Returns the profile and {} or {'knob': 'torque' | 'clock',
     'scale': s}. LimitError where neither holds (gravity and the dwells alone heat the motor)."""
 
-    def rms_ok(prof: CycleProfile) -> bool:
-        return bool(np.all(np.array(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use']) <= 1.0))
+    def rms_use(prof: CycleProfile) -> float:
+        return float(max(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use']))
 
-    def by_torque(scale: float) -> tuple[CycleProfile, bool]:
+    def by_torque(scale: float) -> tuple[CycleProfile, float]:
         m = drive.servo.torque_margin
         d = replace(drive, servo=replace(drive.servo, torque_margin=1.0 - scale * (1.0 - m)))
         prof = time_optimal(profile, limits, samples=samples, drive=d)
-        return prof, rms_ok(prof)
+        return prof, rms_use(prof)
 
-    def by_clock(scale: float) -> tuple[CycleProfile, bool]:
+    def by_clock(scale: float) -> tuple[CycleProfile, float]:
         caps = ServoLimits(limits.max_velocity * scale, limits.max_acceleration * scale**2,
                            limits.max_jerk * scale**3)
         prof = time_optimal(profile, caps, samples=samples, drive=drive)
-        return prof, rms_ok(prof)
+        return prof, rms_use(prof)
 
     fast = time_optimal(profile, limits, samples=samples, drive=drive)
-    if rms_ok(fast):
+    over = rms_use(fast)
+    if over <= 1.0:
         return fast, {}
-    over = max(drive.torque_check(fast.t, fast.pos, fast.vel, fast.acc)['rms_use'])
-    # first guesses: the RMS as if it scaled with the usable torque, or with the square of the clock
-    for knob, timed, first in (('torque', by_torque, 0.98 / over), ('clock', by_clock, (0.98 / over) ** 0.5)):
-        found = _largest_holding(timed, first)
+    # first guesses: the RMS use as if it went with the square root of the usable torque (nearly
+    # so where the torque binds), or with the clock
+    for knob, timed, first in (('torque', by_torque, (0.995 / over) ** 2), ('clock', by_clock, 0.995 / over)):
+        found = _largest_holding(timed, over, first, THERMAL_LEAST[knob])
         if found is not None:
             return found[0], dict(knob=knob, scale=found[1])
     raise LimitError(f'the RMS torque passes the continuous rating of {drive.servo.name} at every speed tried '
-                     f'({over:.2f} of it at the fastest): gravity and the dwells alone heat the motor; a larger '
-                     'servo or a lighter load')
+                     f'({over:.2f} of it at the fastest, still over at {THERMAL_LEAST["clock"]:g} of its clock): '
+                     'gravity and the dwells alone all but heat the motor; a larger servo or a lighter load')
 
 
 def time_optimal_bound(profile: CycleProfile, limits: ServoLimits, drive: DriveModel | None = None,
