@@ -101,31 +101,50 @@ def worker_nice() -> int:
     return int(env)
 
 
-def _start_niced(proc: mp.process.BaseProcess) -> None:
-    """Start the worker at a lower CPU priority (WORKER_NICE), from a thread of its own.
+def _niced(start: Callable[[], None]) -> None:
+    """Run start() (which starts a process) from a thread of its own at WORKER_NICE.
 
-    A resynthesis takes a whole core for seconds (its imports alone for one or two), and on the
-    cell's controller it must not take CPU from the motor-rate paths. On Linux the nice value
-    belongs to the thread and a child process inherits its starter's, so the worker runs niced
-    from its first instruction while no thread of this node is slowed.
+    A resynthesis takes a whole core for seconds, and on the cell's controller it must not take
+    CPU from the motor-rate paths. On Linux the nice value belongs to the thread and a child
+    process inherits its starter's, so what start() starts runs niced from its first
+    instruction while no thread of this node is slowed.
     """
     failed: list[BaseException] = []
     nice = worker_nice()
 
-    def start() -> None:
+    def niced() -> None:
         try:
             os.nice(nice)
         except OSError:  # not allowed here: the worker runs at this node's priority
             pass
         try:
-            proc.start()
+            start()
         except BaseException as exc:  # handed to the caller below
             failed.append(exc)
-    starter = threading.Thread(target=start, name='synthesis-worker-start')
+    starter = threading.Thread(target=niced, name='synthesis-worker-start')
     starter.start()
     starter.join()
     if failed:
         raise failed[0]
+
+
+# What a worker needs imported (numpy, scipy, pymoo, toppra and, through toppra, matplotlib: one
+# or two seconds of CPU on the cell's controller).
+WORKER_PRELOAD = ('fivebar_packing.cell.state',)
+
+
+def worker_context() -> Any:
+    """How workers start: forked from a fork server that imported WORKER_PRELOAD once, at the
+    node's start, so a resynthesis begins at once. The server is a process of its own (a fork of
+    this node would inherit its DDS threads), started niced, so that it and every worker it
+    forks run at WORKER_NICE. spawn where there is no fork server (each worker imports)."""
+    if 'forkserver' not in mp.get_all_start_methods():
+        return mp.get_context('spawn')
+    ctx = mp.get_context('forkserver')
+    ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+    from multiprocessing import forkserver
+    _niced(forkserver.ensure_running)
+    return ctx
 
 
 def _end_worker(proc: mp.process.BaseProcess) -> None:
@@ -176,7 +195,7 @@ class SynthesisNode(Node):
         self._busy = False
         self._proc: Any = None
         self._fraction = cell.ProgressFraction()
-        self._ctx = mp.get_context('spawn')  # no fork of a process that runs DDS threads
+        self._ctx = worker_context()
         self._queue: Any = None
         self._outcome: tuple[str, Any] | None = None
         self._done = threading.Event()
@@ -313,7 +332,7 @@ class SynthesisNode(Node):
         # daemonic process may not; destroy_node ends it instead.
         proc = self._ctx.Process(target=type(self).worker_target, args=(req, self._queue), daemon=False)
         try:
-            _start_niced(proc)
+            _niced(proc.start)
         except OSError as exc:
             return self._refuse(response, f'resynthesis failed, previous mechanism kept: cannot start the worker '
                                           f'({exc})', error=True)

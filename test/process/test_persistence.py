@@ -272,7 +272,10 @@ def test_sigkill_mid_resynthesis_restarts_on_the_last_good_result(tmp_path):
                 else:
                     assert spin_for(ex, 300.0, when), f'no {name} progress: {c.progress}'
                     assert not fut.done(), f'the resynthesis ended before the kill: {fut.result().message}'
-                workers = [cmd for _, cmd in _group(proc.pid) if 'spawn_main' in cmd]
+                # the worker and its pool: forked from the node's fork server (the first, started
+                # with the node), whose command line they share
+                group = sorted(_group(proc.pid))
+                workers = [cmd for _, cmd in group if 'forkserver' in cmd][1:]
                 if name.startswith('the temporary appears'):
                     # Poll the folder and kill the moment a temporary shows (or state.json changes).
                     st_before = (state_dir / 'state.json').stat()
@@ -286,8 +289,8 @@ def test_sigkill_mid_resynthesis_restarts_on_the_last_good_result(tmp_path):
                     caught = bool(_temps(state_dir) - before)
                 left = _kill_group(proc)
                 assert not left, f'still alive after SIGKILL of the group: {left}'
-                if not stall and not name.startswith('the temporary appears'):
-                    assert workers, 'the synthesis worker was not running when the group was killed'
+                if not stall and strict:  # the others may come as the worker ends (its result may be written)
+                    assert workers, f'the synthesis worker was not running when the group was killed: {name}, {group}'
             if stall == 'dump':
                 with pytest.raises(ValueError):
                     json.loads(tmp.read_bytes())  # the half-written temporary is still there
