@@ -86,7 +86,8 @@ class Recorder(Node):
     def __init__(self, context: Context, ns: str, topics: list[tuple[str, str]], out: queue.SimpleQueue[Any]):
         super().__init__('fivebar_record', context=context)
         self.ns, self.out = ns, out
-        self._takers = PolledTakers(self, TAKE_HZ)
+        # every topic taken by a thread of its own: the executor keeps only the discovery timer
+        self._takers = PolledTakers(self, TAKE_HZ, thread='fivebar_record takes')
         self.pending = {full_name(ns, t): (t, ty) for t, ty in topics}
         self.subscribed: list[str] = []
         self._bridge_state = ''
@@ -102,13 +103,17 @@ class Recorder(Node):
             offers = [i.qos_profile for i in infos]
             hashes = {str(i.topic_type_hash) for i in infos if i.topic_type_hash.version >= 0}
             self.out.put(('topic', name, type_name, [qos_offer(o) for o in offers], min(hashes) if hashes else ''))
-            # Every message, in order, taken in batches by the one timer of all topics: a callback
-            # each (joint_states at 125 Hz, the stream at 500 Hz) kept this process's executor
-            # waking hundreds of times a second. The decimated stream too: Recording keeps one per
+            # Every message, in order, taken in batches by the one taker thread of all topics: a
+            # callback each (joint_states at 125 Hz, the stream at 500 Hz) kept this process's
+            # executor waking hundreds of times a second. The decimated stream too: Recording keeps one per
             # slot by the messages' reception times, whenever they are taken.
             self._takers.add(_type_of(type_name), name, self._taker(name, rel == BRIDGE_STATE),
                              qos=request_qos(offers, rel), newest_only=False)
             self.subscribed.append(name)
+
+    def destroy_node(self) -> None:
+        self._takers.destroy()
+        super().destroy_node()
 
     def _taker(self, name: str, bridge_state: bool) -> Any:
         def take(data: bytes, info: dict[str, int]) -> None:
@@ -309,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     end = time.monotonic() + args.duration if args.duration else None
     try:
         while not _STOP.is_set() and thread.is_alive() and (end is None or time.monotonic() < end):
-            spin_once(ex, node, 0.05)
+            spin_once(ex, node, 0.2)  # the discovery timer only: the topics have their own thread
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)

@@ -156,9 +156,9 @@ class RosSide:
         want = time.monotonic() < self.watched_until
         if want and not self._fast:
             # the stream at the plots' sample rate, newest only: not a callback per 500 Hz message
-            # and joint_states (125 Hz) the same way, by the same timer: the plots pair each
-            # setpoint with feedback
-            self._fast = PolledTakers(self.node, SETPOINT_SAMPLES_HZ)
+            # and joint_states (125 Hz) the same way, by the same thread (the plots pair each
+            # setpoint with feedback), not by the executor: 50 wait-set rebuilds a second saved
+            self._fast = PolledTakers(self.node, SETPOINT_SAMPLES_HZ, thread='fivebar_web takes')
             self._fast.add(JointTrajectory, f'{self.ns}/joint_trajectory', self._on_stream)
             self._fast.add(JointState, f'{self.ns}/joint_states', lambda msg, _: self._on_joints(msg), raw=False)
         elif not want and self._fast:
@@ -180,6 +180,8 @@ class RosSide:
     def close(self) -> None:
         self._stop.set()
         self.thread.join(timeout=2.0)
+        if self._fast is not None and not self.thread.is_alive():
+            self._fast.destroy()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
 

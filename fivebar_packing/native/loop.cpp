@@ -47,6 +47,8 @@ void Loop::stop() {
 }
 
 void Loop::run() {
+  // its own name in the OS (it would inherit its starter's): per-thread CPU figures tell it apart
+  pthread_setname_np(pthread_self(), "motor-loop");
   realtime_.store(set_realtime(priority_));
   int64_t deadline = monotonic_ns();
   while (running_.load(std::memory_order_relaxed)) {

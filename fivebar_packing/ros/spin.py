@@ -4,6 +4,7 @@ the nodes' shared main()."""
 from __future__ import annotations
 
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -138,26 +139,50 @@ class PolledTaker:
 
 
 class PolledTakers:
-    """PolledTaker topics all taken by one timer at rate_hz: the executor wakes rate_hz times a
-    second for all of them (each wake rebuilds the wait set in Python, some 0.5 ms here)."""
+    """PolledTaker topics all taken together rate_hz times a second: by one timer of the node's
+    executor (thread=None; each wake rebuilds the wait set in Python, some 0.5 ms here), or by a
+    thread of their own named `thread`, which sleeps between takes and never touches the
+    executor (then on_message runs on that thread). Topics may be added while it runs."""
 
-    def __init__(self, node: Node, rate_hz: float):
+    def __init__(self, node: Node, rate_hz: float, thread: str | None = None):
         self.node = node
-        self.takers: list[PolledTaker] = []
-        self.timer = node.create_timer(1.0 / rate_hz, self.take)
+        self.takers: list[PolledTaker] = []  # replaced, never changed in place: a take reads a whole list
+        self._period = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self.timer = node.create_timer(self._period, self.take) if thread is None else None
+        self._thread = threading.Thread(target=self._run, name=thread, daemon=True) if thread is not None else None
+        if self._thread is not None:
+            self._thread.start()
 
     def add(self, msg_type: Any, topic: str, on_message: Callable[[Any, dict[str, Any]], None], raw: bool = True,
             qos: QoSProfile = NEWEST_ONLY, newest_only: bool = True) -> PolledTaker:
         taker = PolledTaker(self.node, msg_type, topic, on_message, raw, qos, newest_only)
-        self.takers.append(taker)
+        self.takers = [*self.takers, taker]
         return taker
 
     def take(self) -> None:
         for taker in self.takers:
             taker.take()
 
+    def _run(self) -> None:
+        while not self._stop.wait(self._period):
+            try:
+                self.take()
+            except (RuntimeError, ValueError) as exc:  # as spin_once: a message rclpy cannot take
+                if not rclpy.ok(context=self.node.context):
+                    return
+                self.node.get_logger().error(f'{threading.current_thread().name}: {exc}; taking on')
+
     def destroy(self) -> None:
-        self.node.destroy_timer(self.timer)
+        """Stop taking (the thread ended, then what came since its last take taken), then drop
+        the subscriptions."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            if rclpy.ok(context=self.node.context):
+                self.take()
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
         for taker in self.takers:
             taker.destroy()
         self.takers = []
