@@ -22,11 +22,10 @@ from pymoo.core.problem import Problem
 from pymoo.operators.sampling.rnd import FloatRandomSampling
 from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
 from pymoo.termination import get_termination
-from pymoo.util import default_random_state
-from pymoo.util.randomized_argsort import randomized_argsort
 
 from ..linkage.kinematics import DyadSolution, count_reversals, dyad_inverse, max_step, unit
 from ..linkage.path import DesiredPath, same_as_next
+from .nsga_arrays import ArrayEvaluator, ArrayNSGA2, ArrayRankAndCrowding
 
 # Smallest crank or pivot-to-path distance (mm) that is still a mechanism.
 MIN_LINK_MM = 1.0
@@ -308,63 +307,14 @@ class Front:
     history_best: list[tuple[float, float]] = field(default_factory=list)
 
 
-class ArrayRankAndCrowding(RankAndCrowding):
-    """pymoo's NSGA-II survival (RankAndCrowding), reading each individual once.
-
-    pymoo's own split by feasibility reads F, CV and FEAS through every individual's get() (and
-    computes CV through its configurable calc_cv) each generation: that cost more than our
-    vectorised evaluations. This takes the same steps on arrays: the same survivors in the same
-    order, the same rank and crowding, the same random draws (test_problems compares the two).
-    Only for pymoo's default constraint handling (inequalities, CV = sum of positive G).
-    """
-
-    @default_random_state
-    def do(self, problem, pop, *args, n_survive=None, random_state=None, return_indices=False, **kwargs):
-        if len(pop) == 0 or return_indices or problem.n_eq_constr > 0 or not problem.has_constraints():
-            return super().do(problem, pop, *args, n_survive=n_survive, random_state=random_state,
-                              return_indices=return_indices, **kwargs)
-        n_survive = len(pop) if n_survive is None else min(n_survive, len(pop))
-        cv = np.empty(len(pop))
-        for k, ind in enumerate(pop):
-            if ind._CV is None:  # pymoo's calc_cv with its default config, without its overhead
-                ind._CV = np.array([np.sum(np.maximum(0.0, ind.G - 0.0)) + 0.0])
-            cv[k] = ind._CV[0]
-        ok = cv <= 0.0
-        feas = np.flatnonzero(ok)
-        infeas = np.flatnonzero(~ok)
-        infeas = infeas[np.argsort(cv[infeas])]
-        survivors = Population() if feas.size == 0 else self._do(
-            problem, pop[feas], *args, n_survive=min(feas.size, n_survive), random_state=random_state, **kwargs)
-        if n_survive - len(survivors) > 0:
-            survivors = Population.merge(survivors, pop[infeas[:n_survive - len(survivors)]])
-        return survivors
-
-    def _do(self, problem, pop, *args, random_state=None, n_survive=None, **kwargs):
-        F = np.array([ind._F for ind in pop]).astype(float, copy=False)
-        survivors: list[int] = []
-        for k, front in enumerate(self.nds.do(F, n_stop_if_ranked=n_survive)):
-            keep = np.arange(len(front))
-            if len(survivors) + len(keep) > n_survive:
-                n_remove = len(survivors) + len(front) - n_survive
-                crowding = self.crowding_func.do(F[front, :], n_remove=n_remove)
-                keep = randomized_argsort(crowding, order='descending', method='numpy',
-                                          random_state=random_state)[:-n_remove]
-            else:
-                crowding = self.crowding_func.do(F[front, :], n_remove=0)
-            for j, i in enumerate(front):  # what Individual.set does for keys that are not attributes
-                pop[i].data['rank'] = k
-                pop[i].data['crowding'] = crowding[j]
-            survivors.extend(front[keep])
-        return pop[survivors]
-
-
-def seeded_start(problem: Problem, settings: SynthesisSettings) -> Population:
+def seeded_start(problem: Problem, settings: SynthesisSettings, stock: bool = False) -> Population:
     """Initial population: the best pop_size of a Latin hypercube of oversample x pop_size points.
 
     The stage-2 landscape has narrow basins of small, smooth mechanisms that a plain random start
     of 100 often misses; a vectorised evaluation of a few thousand candidates costs a few
     milliseconds and finds them far more reliably. Ranked by NSGA-II's own survival
-    (constrained domination, then crowding).
+    (constrained domination, then crowding). stock: pymoo's own evaluator and survival, which
+    give the same population more slowly (for comparisons).
     """
     n = settings.pop_size * settings.oversample
     rng = np.random.default_rng(settings.seed)
@@ -372,8 +322,9 @@ def seeded_start(problem: Problem, settings: SynthesisSettings) -> Population:
     u = (rng.permuted(np.tile(np.arange(n), (problem.n_var, 1)), axis=1).T + rng.random((n, problem.n_var))) / n
     X = problem.xl + u * (problem.xu - problem.xl)
     pop = Population.new(X=X)
-    Evaluator().eval(problem, pop)
-    return ArrayRankAndCrowding().do(problem, pop, n_survive=settings.pop_size, random_state=rng)
+    (Evaluator() if stock else ArrayEvaluator()).eval(problem, pop)
+    survival = RankAndCrowding() if stock else ArrayRankAndCrowding()
+    return survival.do(problem, pop, n_survive=settings.pop_size, random_state=rng)
 
 
 def _has_feasible(pop: Population) -> bool:
@@ -381,16 +332,18 @@ def _has_feasible(pop: Population) -> bool:
 
 
 def run_nsga2(problem: Problem, settings: SynthesisSettings, stage: str, progress: ProgressFn | None = None,
-              until_feasible: bool = False) -> Front:
+              until_feasible: bool = False, stock: bool = False) -> Front:
     """Run NSGA-II generation by generation (so progress can be reported) and return its front.
 
     until_feasible: stop after the first generation that holds a feasible candidate (for a
     screen that only asks whether there is one: NSGA-II's survival keeps feasible candidates
     before infeasible ones, so once there is one there is one at the last generation too).
+    stock: pymoo's own NSGA2 throughout (the same front, more slowly: for comparisons); else
+    ArrayNSGA2, which does pymoo's per-generation bookkeeping on arrays.
     """
-    start = seeded_start(problem, settings) if settings.oversample > 1 else FloatRandomSampling()
-    algorithm = NSGA2(pop_size=settings.pop_size, sampling=start, eliminate_duplicates=True,
-                      survival=ArrayRankAndCrowding())
+    start = seeded_start(problem, settings, stock) if settings.oversample > 1 else FloatRandomSampling()
+    nsga2 = NSGA2 if stock else ArrayNSGA2
+    algorithm = nsga2(pop_size=settings.pop_size, sampling=start, eliminate_duplicates=True)
     algorithm.setup(problem, termination=get_termination('n_gen', settings.n_gen), seed=settings.seed, verbose=False)
     while algorithm.has_next():
         algorithm.next()

@@ -1,0 +1,281 @@
+"""pymoo's NSGA-II with its per-generation bookkeeping done on arrays: the same steps, the same
+random draws in the same order, so the same fronts bit for bit (test_nsga_arrays compares).
+
+pymoo keeps a population as an array of Individual objects and reads every value through
+Individual.get (hasattr, getattr), one individual and one key at a time, in its tournament,
+crossover, mutation, repair, duplicate elimination, evaluator and survival: for our vectorised
+problems that cost twice the evaluations. Here each population is read once into arrays and
+pymoo's own operator kernels (SBX._do, PM._do, random_permutations, cdist) do the numerics, so
+pymoo stays the optimiser. Each piece falls back to pymoo's own code where it is configured in
+a way these shortcuts do not cover.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from pymoo.algorithms.moo.nsga2 import NSGA2, binary_tournament
+from pymoo.core.crossover import Crossover
+from pymoo.core.duplicate import DefaultDuplicateElimination, default_attr
+from pymoo.core.evaluator import Evaluator
+from pymoo.core.individual import Individual
+from pymoo.core.mating import Mating
+from pymoo.core.mutation import Mutation
+from pymoo.core.operator import Operator
+from pymoo.core.population import Population
+from pymoo.core.repair import NoRepair
+from pymoo.core.variable import get as variable_value
+from pymoo.operators.selection.tournament import TournamentSelection
+from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
+from pymoo.util import default_random_state
+from pymoo.util.misc import cdist, random_permutations
+from pymoo.util.randomized_argsort import randomized_argsort
+
+
+def tournament_winners(P: np.ndarray, cv: np.ndarray, F: np.ndarray, crowding: np.ndarray,
+                       random_state: np.random.Generator) -> np.ndarray:
+    """pymoo's binary_tournament ('comp_by_dom_and_crowding') on arrays: the winner of each pair
+    P (k, 2) of population indices, given each member's CV (n,), F (n, m) and crowding (n,).
+
+    Either infeasible: the smaller CV wins; both feasible: the dominating one, else the larger
+    crowding. pymoo breaks each remaining tie by random_state.choice([a, b]), tournament by
+    tournament; that is one integers(0, 2) draw each, so one draw of all ties is the same stream.
+    """
+    a, b = P[:, 0], P[:, 1]
+    cva, cvb = cv[a], cv[b]
+    either_infeasible = (cva > 0.0) | (cvb > 0.0)
+    less = (F[a] < F[b]).any(axis=1)
+    more = (F[b] < F[a]).any(axis=1)
+    a_dominates = less & ~more
+    b_dominates = more & ~less
+    ca, cb = crowding[a], crowding[b]
+    a_wins = np.where(either_infeasible, cva < cvb, a_dominates | (~b_dominates & (ca > cb)))
+    b_wins = np.where(either_infeasible, cva > cvb, b_dominates | (~a_dominates & (ca < cb)))
+    S = np.where(a_wins, a, b)
+    tie = np.flatnonzero(~a_wins & ~b_wins)
+    if tie.size:
+        S[tie] = np.where(random_state.integers(0, 2, size=tie.size) == 0, a[tie], b[tie])
+    return S.astype(int, copy=False)
+
+
+def population_arrays(pop: Population) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """X, F, CV and crowding of an evaluated population, each read once per individual
+    (crowding NaN where survival set none; CV through pymoo's own, cached, property)."""
+    X = np.array([ind._X for ind in pop], dtype=float)
+    F = np.array([ind._F for ind in pop], dtype=float)
+    cv = np.array([ind.CV[0] for ind in pop], dtype=float)
+    crowding = np.array([ind.data.get('crowding', np.nan) for ind in pop], dtype=float)
+    return X, F, cv, crowding
+
+
+def array_binary_tournament(pop: Population, P: np.ndarray, algorithm: Any, **kwargs: Any) -> np.ndarray:
+    """Drop-in for pymoo's binary_tournament (same signature, same winners, same draws)."""
+    if P.shape[1] != 2:
+        raise ValueError('Only implemented for binary tournament!')
+    if algorithm.tournament_type != 'comp_by_dom_and_crowding':
+        return binary_tournament(pop, P, algorithm, **kwargs)
+    _, F, cv, crowding = population_arrays(pop)
+    return tournament_winners(P, cv, F, crowding, algorithm.random_state)[:, None]
+
+
+def duplicate_rows(X: np.ndarray, other: np.ndarray | None, epsilon: float) -> np.ndarray:
+    """pymoo's DefaultDuplicateElimination._do on arrays: rows of X within epsilon of an earlier
+    row (other None) or of any row of other, by the same scipy distances. (pymoo sets the upper
+    triangle and NaN distances to inf first; neither can pass D <= epsilon.)"""
+    if other is None:
+        return np.tril(cdist(X, X) <= epsilon, k=-1).any(axis=1)
+    return (cdist(X, other) <= epsilon).any(axis=1)
+
+
+def new_population(X: np.ndarray) -> Population:
+    """Population.new('X', X) without Population.set's per-individual checks: the same individuals."""
+    pop = Population.empty(len(X))
+    for ind, x in zip(pop, X, strict=True):
+        ind._X = x.copy()
+    return pop
+
+
+def default_cv(G: np.ndarray) -> np.ndarray:
+    """pymoo's calc_cv under its default config, for inequality constraints G (n, k) only: the
+    sum of the positive G per row, as pymoo computes it one individual at a time (the same
+    floats: numpy sums each row alike)."""
+    return np.maximum(0.0, G - 0.0).sum(axis=1) + 0.0
+
+
+def _plain(op: Any, base: type[Crossover] | type[Mutation]) -> bool:
+    """Whether op runs base's do() and Operator.__call__ unchanged, without a vtype or repair."""
+    cls: Any = type(op)
+    return (isinstance(op, base) and cls.do is base.do and cls.__call__ is Operator.__call__
+            and op.vtype is None and op.repair is None)
+
+
+class ArrayMating(Mating):
+    """pymoo's Mating with its defaults (binary tournament, a two-parent two-child crossover, a
+    mutation, no repair, duplicate elimination by distance in X) on arrays.
+
+    The steps of InfillCriterion.do, TournamentSelection, Crossover.do, Mutation.do and
+    DefaultDuplicateElimination.do in their order, with their random draws; the numerics are the
+    operators' own _do. Any other configuration goes to pymoo's Mating.
+    """
+
+    def arrays_apply(self, problem: Any, algorithm: Any) -> bool:
+        sel, cx, mut, dup = self.selection, self.crossover, self.mutation, self.eliminate_duplicates
+        return (type(sel) is TournamentSelection and sel.pressure == 2
+                and sel.func_comp in (binary_tournament, array_binary_tournament)
+                and getattr(algorithm, 'tournament_type', None) == 'comp_by_dom_and_crowding'
+                and _plain(cx, Crossover) and cx.n_parents == 2 and cx.n_offsprings == 2
+                and _plain(mut, Mutation) and type(self.repair) is NoRepair
+                and type(dup) is DefaultDuplicateElimination and dup.func is default_attr)
+
+    def do(self, problem, pop, n_offsprings, random_state=None, n_max_iterations=None, **kwargs):
+        algorithm = kwargs.get('algorithm')
+        if random_state is None or len(pop) == 0 or not self.arrays_apply(problem, algorithm):
+            return super().do(problem, pop, n_offsprings, random_state=random_state,
+                              n_max_iterations=n_max_iterations, **kwargs)
+        n_max_iterations = self.n_max_iterations if n_max_iterations is None else n_max_iterations
+        X, F, cv, crowding = population_arrays(pop)
+        off = np.empty((0, problem.n_var))
+        n_infills = 0
+        while len(off) < n_offsprings:
+            new = self._offspring(problem, X, F, cv, crowding, n_offsprings - len(off), random_state, kwargs)
+            new = self._unique(new, X, off)
+            off = np.concatenate([off, new[:n_offsprings - len(off)]])
+            n_infills += 1
+            if n_infills >= n_max_iterations:
+                break
+        return new_population(off)
+
+    def _offspring(self, problem, X, F, cv, crowding, n_remaining, random_state, kwargs) -> np.ndarray:
+        """One round of selection, crossover and mutation: (2 * matings, n_var)."""
+        cx, mut = self.crossover, self.mutation
+        n_matings = math.ceil(n_remaining / cx.n_offsprings)
+        n_random = n_matings * cx.n_parents * self.selection.pressure
+        P = random_permutations(math.ceil(n_random / len(X)), len(X), random_state=random_state)[:n_random]
+        S = tournament_winners(np.reshape(P, (n_matings * cx.n_parents, 2)), cv, F, crowding, random_state)
+        parents = X[np.reshape(S, (n_matings, cx.n_parents)).T]  # (n_parents, n_matings, n_var)
+        cross = random_state.random(n_matings) < variable_value(cx.prob, size=n_matings)
+        Xp = parents.copy()  # without crossover a mating passes its parents on (n_offsprings == n_parents)
+        if np.any(cross):
+            Q = cx._do(problem, parents, random_state=random_state, **kwargs)
+            Xp[:, cross] = Q[:, cross]
+        Xc = Xp.reshape(-1, X.shape[1])
+        Xm = mut._do(problem, Xc, random_state=random_state, **kwargs)
+        mutate = random_state.random(size=len(Xc)) <= variable_value(mut.prob, size=len(Xc))
+        return np.where(mutate[:, None], Xm, Xc)
+
+    def _unique(self, new: np.ndarray, X: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """DefaultDuplicateElimination.do(new, pop, off): against itself, the parents, the rest."""
+        eps = self.eliminate_duplicates.epsilon
+        new = new[~duplicate_rows(new, None, eps)]
+        for other in (X, off):
+            if len(other) > 0:
+                if len(new) == 0:
+                    break
+                new = new[~duplicate_rows(new, other, eps)]
+        return new
+
+
+class ArrayEvaluator(Evaluator):
+    """pymoo's Evaluator, reading X once and writing each result straight to the individuals."""
+
+    def _eval(self, problem, pop, evaluate_values_of, **kwargs):
+        X = np.array([ind._X for ind in pop])
+        out = problem.evaluate(X, return_values_of=evaluate_values_of, return_as_dictionary=True, **kwargs)
+        for key, val in out.items():
+            if val is None:
+                continue
+            each = hasattr(val, '__len__') and not isinstance(val, str)
+            if each and len(val) != len(pop):
+                raise ValueError(f'{key}: {len(val)} values for {len(pop)} individuals')
+            if not each:
+                vals: Any = [val] * len(pop)
+            elif isinstance(val, np.ndarray) and val.ndim > 1:
+                vals = [row.copy() for row in val]  # as Population.set: no individual holds the whole array
+            else:
+                vals = [v.copy() if isinstance(v, np.ndarray) and not v.flags['OWNDATA'] else v for v in val]
+            if hasattr(Individual, key):
+                for ind, v in zip(pop, vals, strict=True):
+                    setattr(ind, key, v)
+            else:
+                for ind, v in zip(pop, vals, strict=True):
+                    ind.data[key] = v
+        keys = out.keys()
+        for ind in pop:
+            ind.evaluated.update(keys)
+
+
+class ArrayRankAndCrowding(RankAndCrowding):
+    """pymoo's NSGA-II survival (RankAndCrowding), reading each individual once.
+
+    pymoo's own split by feasibility reads F, CV and FEAS through every individual's get() (and
+    computes CV through its configurable calc_cv) each generation: that cost more than our
+    vectorised evaluations. This takes the same steps on arrays: the same survivors in the same
+    order, the same rank and crowding, the same random draws (test_nsga_arrays compares the two).
+    Only for pymoo's default constraint handling (inequalities, CV = sum of positive G).
+    """
+
+    @default_random_state
+    def do(self, problem, pop, *args, n_survive=None, random_state=None, return_indices=False, **kwargs):
+        if len(pop) == 0 or return_indices or problem.n_eq_constr > 0 or not problem.has_constraints():
+            return super().do(problem, pop, *args, n_survive=n_survive, random_state=random_state,
+                              return_indices=return_indices, **kwargs)
+        n_survive = len(pop) if n_survive is None else min(n_survive, len(pop))
+        fresh = [ind for ind in pop if ind._CV is None]
+        if fresh:  # pymoo's calc_cv with its default config, for all at once
+            for ind, v in zip(fresh, default_cv(np.array([ind._G for ind in fresh], dtype=float)), strict=True):
+                ind._CV = np.array([v])
+        cv = np.array([ind._CV[0] for ind in pop], dtype=float)
+        ok = cv <= 0.0
+        feas = np.flatnonzero(ok)
+        infeas = np.flatnonzero(~ok)
+        infeas = infeas[np.argsort(cv[infeas])]
+        survivors = Population() if feas.size == 0 else self._do(
+            problem, pop[feas], *args, n_survive=min(feas.size, n_survive), random_state=random_state, **kwargs)
+        if n_survive - len(survivors) > 0:
+            survivors = Population.merge(survivors, pop[infeas[:n_survive - len(survivors)]])
+        return survivors
+
+    def _do(self, problem, pop, *args, random_state=None, n_survive=None, **kwargs):
+        F = np.array([ind._F for ind in pop]).astype(float, copy=False)
+        survivors: list[int] = []
+        for k, front in enumerate(self.nds.do(F, n_stop_if_ranked=n_survive)):
+            keep = np.arange(len(front))
+            if len(survivors) + len(keep) > n_survive:
+                n_remove = len(survivors) + len(front) - n_survive
+                crowding = self.crowding_func.do(F[front, :], n_remove=n_remove)
+                keep = randomized_argsort(crowding, order='descending', method='numpy',
+                                          random_state=random_state)[:-n_remove]
+            else:
+                crowding = self.crowding_func.do(F[front, :], n_remove=0)
+            for j, i in enumerate(front):  # what Individual.set does for keys that are not attributes
+                pop[i].data['rank'] = k
+                pop[i].data['crowding'] = crowding[j]
+            survivors.extend(front[keep])
+        return pop[survivors]
+
+
+class ArrayNSGA2(NSGA2):
+    """pymoo's NSGA2 with the array survival, tournament, mating and evaluator above."""
+
+    mating: Mating
+
+    def __init__(self, pop_size: int = 100, **kwargs: Any):
+        kwargs.setdefault('selection', TournamentSelection(func_comp=array_binary_tournament))
+        kwargs.setdefault('survival', ArrayRankAndCrowding())
+        kwargs.setdefault('evaluator', ArrayEvaluator())
+        super().__init__(pop_size=pop_size, **kwargs)
+        m = self.mating
+        if type(m) is Mating:
+            self.mating = ArrayMating(m.selection, m.crossover, m.mutation, repair=m.repair,
+                                      eliminate_duplicates=m.eliminate_duplicates,
+                                      n_max_iterations=m.n_max_iterations)
+
+    def _set_optimum(self, **kwargs):
+        """NSGA2's: the rank-0 members, or the least infeasible one if none is feasible."""
+        pop = self.pop
+        if not any(ind.FEAS[0] for ind in pop):
+            self.opt = pop[[int(np.argmin([ind.CV[0] for ind in pop]))]]
+        else:
+            self.opt = pop[np.array([ind.data.get('rank') == 0 for ind in pop], dtype=bool)]
