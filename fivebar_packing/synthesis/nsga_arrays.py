@@ -177,33 +177,39 @@ class ArrayMating(Mating):
         return new
 
 
+def set_evaluated(pop: Population, out: dict[str, Any]) -> None:
+    """What Evaluator._eval does with a problem's output: each value to its individual (a copy
+    of its row, as Population.set makes), then the keys marked as evaluated."""
+    for key, val in out.items():
+        if val is None:
+            continue
+        each = hasattr(val, '__len__') and not isinstance(val, str)
+        if each and len(val) != len(pop):
+            raise ValueError(f'{key}: {len(val)} values for {len(pop)} individuals')
+        if not each:
+            vals: Any = [val] * len(pop)
+        elif isinstance(val, np.ndarray) and val.ndim > 1:
+            vals = [row.copy() for row in val]
+        else:
+            vals = [v.copy() if isinstance(v, np.ndarray) and not v.flags['OWNDATA'] else v for v in val]
+        if hasattr(Individual, key):
+            for ind, v in zip(pop, vals, strict=True):
+                setattr(ind, key, v)
+        else:
+            for ind, v in zip(pop, vals, strict=True):
+                ind.data[key] = v
+    keys = out.keys()
+    for ind in pop:
+        ind.evaluated.update(keys)
+
+
 class ArrayEvaluator(Evaluator):
     """pymoo's Evaluator, reading X once and writing each result straight to the individuals."""
 
     def _eval(self, problem, pop, evaluate_values_of, **kwargs):
         X = np.array([ind._X for ind in pop])
-        out = problem.evaluate(X, return_values_of=evaluate_values_of, return_as_dictionary=True, **kwargs)
-        for key, val in out.items():
-            if val is None:
-                continue
-            each = hasattr(val, '__len__') and not isinstance(val, str)
-            if each and len(val) != len(pop):
-                raise ValueError(f'{key}: {len(val)} values for {len(pop)} individuals')
-            if not each:
-                vals: Any = [val] * len(pop)
-            elif isinstance(val, np.ndarray) and val.ndim > 1:
-                vals = [row.copy() for row in val]  # as Population.set: no individual holds the whole array
-            else:
-                vals = [v.copy() if isinstance(v, np.ndarray) and not v.flags['OWNDATA'] else v for v in val]
-            if hasattr(Individual, key):
-                for ind, v in zip(pop, vals, strict=True):
-                    setattr(ind, key, v)
-            else:
-                for ind, v in zip(pop, vals, strict=True):
-                    ind.data[key] = v
-        keys = out.keys()
-        for ind in pop:
-            ind.evaluated.update(keys)
+        set_evaluated(pop, problem.evaluate(X, return_values_of=evaluate_values_of, return_as_dictionary=True,
+                                            **kwargs))
 
 
 class ArrayRankAndCrowding(RankAndCrowding):
@@ -216,44 +222,93 @@ class ArrayRankAndCrowding(RankAndCrowding):
     Only for pymoo's default constraint handling (inequalities, CV = sum of positive G).
     """
 
+    def applies(self, problem: Any) -> bool:
+        return problem.n_eq_constr == 0 and problem.has_constraints()
+
     @default_random_state
     def do(self, problem, pop, *args, n_survive=None, random_state=None, return_indices=False, **kwargs):
-        if len(pop) == 0 or return_indices or problem.n_eq_constr > 0 or not problem.has_constraints():
+        if len(pop) == 0 or return_indices or not self.applies(problem):
             return super().do(problem, pop, *args, n_survive=n_survive, random_state=random_state,
                               return_indices=return_indices, **kwargs)
-        n_survive = len(pop) if n_survive is None else min(n_survive, len(pop))
         fresh = [ind for ind in pop if ind._CV is None]
         if fresh:  # pymoo's calc_cv with its default config, for all at once
             for ind, v in zip(fresh, default_cv(np.array([ind._G for ind in fresh], dtype=float)), strict=True):
                 ind._CV = np.array([v])
         cv = np.array([ind._CV[0] for ind in pop], dtype=float)
+        F = np.array([ind._F for ind in pop], dtype=float)
+        order, rank, crowding = self.select(F, cv, n_survive, random_state)
+        self._write(pop, rank, crowding)
+        return pop[order]
+
+    def select(self, F: np.ndarray, cv: np.ndarray, n_survive: int | None,
+               random_state: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Survival on arrays: (survivors in order, rank, crowding), rank -1 and crowding NaN
+        where pymoo would set none. Feasible (CV <= 0) first by rank and crowding, then the
+        infeasible by CV, as Survival.do with split_by_feasibility."""
+        n_survive = len(cv) if n_survive is None else min(n_survive, len(cv))
         ok = cv <= 0.0
         feas = np.flatnonzero(ok)
         infeas = np.flatnonzero(~ok)
         infeas = infeas[np.argsort(cv[infeas])]
-        survivors = Population() if feas.size == 0 else self._do(
-            problem, pop[feas], *args, n_survive=min(feas.size, n_survive), random_state=random_state, **kwargs)
-        if n_survive - len(survivors) > 0:
-            survivors = Population.merge(survivors, pop[infeas[:n_survive - len(survivors)]])
-        return survivors
+        rank = np.full(len(cv), -1)
+        crowding = np.full(len(cv), np.nan)
+        kept = np.empty(0, dtype=int)
+        if feas.size:
+            kept, rank[feas], crowding[feas] = self._fronts(F[feas], min(feas.size, n_survive), random_state)
+            kept = feas[kept]
+        return np.concatenate([kept, infeas[:n_survive - kept.size]]), rank, crowding
 
-    def _do(self, problem, pop, *args, random_state=None, n_survive=None, **kwargs):
-        F = np.array([ind._F for ind in pop]).astype(float, copy=False)
+    def _fronts(self, F, n_survive, random_state):
+        """RankAndCrowding._do on arrays: (survivors, rank, crowding) of F's rows."""
         survivors: list[int] = []
+        rank = np.full(len(F), -1)
+        crowding = np.full(len(F), np.nan)
         for k, front in enumerate(self.nds.do(F, n_stop_if_ranked=n_survive)):
             keep = np.arange(len(front))
             if len(survivors) + len(keep) > n_survive:
                 n_remove = len(survivors) + len(front) - n_survive
-                crowding = self.crowding_func.do(F[front, :], n_remove=n_remove)
-                keep = randomized_argsort(crowding, order='descending', method='numpy',
-                                          random_state=random_state)[:-n_remove]
+                cd = self.crowding_func.do(F[front, :], n_remove=n_remove)
+                keep = randomized_argsort(cd, order='descending', method='numpy', random_state=random_state)[:-n_remove]
             else:
-                crowding = self.crowding_func.do(F[front, :], n_remove=0)
-            for j, i in enumerate(front):  # what Individual.set does for keys that are not attributes
-                pop[i].data['rank'] = k
-                pop[i].data['crowding'] = crowding[j]
+                cd = self.crowding_func.do(F[front, :], n_remove=0)
+            rank[front] = k
+            crowding[front] = cd
             survivors.extend(front[keep])
+        return np.array(survivors, dtype=int), rank, crowding
+
+    @staticmethod
+    def _write(pop: Population, rank: np.ndarray, crowding: np.ndarray) -> None:
+        """What RankAndCrowding._do sets on the members of the fronts it ranked (Individual.set
+        of keys that are not attributes: data)."""
+        for i in np.flatnonzero(rank >= 0):
+            pop[i].data['rank'] = int(rank[i])
+            pop[i].data['crowding'] = crowding[i]
+
+    def _do(self, problem, pop, *args, random_state=None, n_survive=None, **kwargs):
+        survivors, rank, crowding = self._fronts(np.array([ind._F for ind in pop], dtype=float), n_survive,
+                                                 random_state)
+        self._write(pop, rank, crowding)
         return pop[survivors]
+
+
+def seeded_survivors(problem: Any, X: np.ndarray, n_survive: int, random_state: np.random.Generator) -> Population:
+    """An evaluated population of the rows of X that NSGA-II's survival keeps, the same as
+    ArrayRankAndCrowding().do(problem, evaluated Population(X)), making individuals only for those."""
+    survival = ArrayRankAndCrowding()
+    out = problem.evaluate(X, return_values_of=['F', 'G', 'H'], return_as_dictionary=True)
+    if not survival.applies(problem) or out.get('G') is None:
+        pop = new_population(X)
+        ArrayEvaluator().eval(problem, pop)
+        return survival.do(problem, pop, n_survive=n_survive, random_state=random_state)
+    F = np.asarray(out['F'], dtype=float)
+    cv = default_cv(np.asarray(out['G'], dtype=float))
+    order, rank, crowding = survival.select(F, cv, n_survive, random_state)
+    pop = new_population(X[order])
+    set_evaluated(pop, {k: v[order] if isinstance(v, np.ndarray) else v for k, v in out.items()})
+    for ind, v in zip(pop, cv[order], strict=True):
+        ind._CV = np.array([v])
+    survival._write(pop, rank[order], crowding[order])
+    return pop
 
 
 class ArrayNSGA2(NSGA2):

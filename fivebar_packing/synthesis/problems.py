@@ -25,7 +25,7 @@ from pymoo.termination import get_termination
 
 from ..linkage.kinematics import DyadSolution, count_reversals, dyad_inverse, max_step, unit
 from ..linkage.path import DesiredPath, same_as_next
-from .nsga_arrays import ArrayEvaluator, ArrayNSGA2, ArrayRankAndCrowding
+from .nsga_arrays import ArrayNSGA2, seeded_survivors
 
 # Smallest crank or pivot-to-path distance (mm) that is still a mechanism.
 MIN_LINK_MM = 1.0
@@ -321,10 +321,11 @@ def seeded_start(problem: Problem, settings: SynthesisSettings, stock: bool = Fa
     # Latin hypercube: one stratum per sample in every variable, strata shuffled independently.
     u = (rng.permuted(np.tile(np.arange(n), (problem.n_var, 1)), axis=1).T + rng.random((n, problem.n_var))) / n
     X = problem.xl + u * (problem.xu - problem.xl)
+    if not stock:  # the same population, with individuals only for the survivors
+        return seeded_survivors(problem, X, settings.pop_size, rng)
     pop = Population.new(X=X)
-    (Evaluator() if stock else ArrayEvaluator()).eval(problem, pop)
-    survival = RankAndCrowding() if stock else ArrayRankAndCrowding()
-    return survival.do(problem, pop, n_survive=settings.pop_size, random_state=rng)
+    Evaluator().eval(problem, pop)
+    return RankAndCrowding().do(problem, pop, n_survive=settings.pop_size, random_state=rng)
 
 
 def _has_feasible(pop: Population) -> bool:

@@ -40,6 +40,7 @@ from fivebar_packing.synthesis.problems import (
     SynthesisSettings,
     evaluate_stage1,
     run_nsga2,
+    seeded_start,
 )
 
 PATH = load_points(default_points_file())
@@ -199,6 +200,20 @@ def test_default_cv_is_pymoos_calc_cv(seed, n, k):
     G = rng.standard_normal((n, k)) * 10.0 ** rng.integers(-8, 8, (n, k))
     expected = np.array([calc_cv(G=g) for g in G])  # what Individual.CV holds, one by one
     assert np.array_equal(default_cv(G), expected)
+
+
+@pytest.mark.parametrize('problem', [Coarse(), Coarse(n_ieq_constr=1), Coarse(n_ieq_constr=0),
+                                     Stage1Problem(PATH, TINY)], ids=['2 constraints', '1', 'none', 'stage 1'])
+def test_seeded_start_is_stock_pymoos(problem):
+    synth = replace(TINY, pop_size=12, oversample=7)
+    ours, theirs = seeded_start(problem, synth), seeded_start(problem, synth, stock=True)
+    assert len(ours) == len(theirs) == 12
+    for a, b in zip(ours, theirs, strict=True):
+        for key in ('X', 'F', 'G', 'H', 'CV'):
+            assert np.array_equal(getattr(a, key), getattr(b, key)) and a.get(key).flags['OWNDATA']
+        assert a.evaluated == b.evaluated
+        assert a.data.keys() == b.data.keys() and a.data.get('rank') == b.data.get('rank')
+        assert np.array_equal(a.data.get('crowding', np.nan), b.data.get('crowding', np.nan), equal_nan=True)
 
 
 def test_evaluator_sets_what_pymoo_sets():
