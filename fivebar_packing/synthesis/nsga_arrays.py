@@ -29,6 +29,7 @@ from pymoo.core.repair import NoRepair
 from pymoo.core.variable import get as variable_value
 from pymoo.operators.selection.tournament import TournamentSelection
 from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
+from pymoo.operators.survival.rank_and_crowding.metrics import FunctionalDiversity, calc_crowding_distance
 from pymoo.util import default_random_state
 from pymoo.util.misc import cdist, random_permutations
 from pymoo.util.randomized_argsort import randomized_argsort
@@ -80,15 +81,6 @@ def array_binary_tournament(pop: Population, P: np.ndarray, algorithm: Any, **kw
     return tournament_winners(P, cv, F, crowding, algorithm.random_state)[:, None]
 
 
-def duplicate_rows(X: np.ndarray, other: np.ndarray | None, epsilon: float) -> np.ndarray:
-    """pymoo's DefaultDuplicateElimination._do on arrays: rows of X within epsilon of an earlier
-    row (other None) or of any row of other, by the same scipy distances. (pymoo sets the upper
-    triangle and NaN distances to inf first; neither can pass D <= epsilon.)"""
-    if other is None:
-        return np.tril(cdist(X, X) <= epsilon, k=-1).any(axis=1)
-    return (cdist(X, other) <= epsilon).any(axis=1)
-
-
 def new_population(X: np.ndarray) -> Population:
     """Population.new('X', X) without Population.set's per-individual checks: the same individuals."""
     pop = Population.empty(len(X))
@@ -102,6 +94,45 @@ def default_cv(G: np.ndarray) -> np.ndarray:
     sum of the positive G per row, as pymoo computes it one individual at a time (the same
     floats: numpy sums each row alike)."""
     return np.maximum(0.0, G - 0.0).sum(axis=1) + 0.0
+
+
+def crowding_distances(F: np.ndarray, fronts: list[np.ndarray]) -> list[np.ndarray]:
+    """pymoo's crowding distance ('cd': calc_crowding_distance, inf for fronts of two or fewer)
+    of each front of F's rows, all fronts in one pass: the same float operations on the same
+    operands (sorted neighbours' gaps over each front's range per objective, summed per point
+    and divided by the number of objectives), so the same values."""
+    out = [np.full(len(f), np.inf) for f in fronts]
+    big = [k for k, f in enumerate(fronts) if len(f) > 2]
+    if not big:
+        return out
+    idx = np.concatenate([fronts[k] for k in big])
+    sizes = np.array([len(fronts[k]) for k in big])
+    seg = np.repeat(np.arange(len(big)), sizes)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    ends = starts + sizes - 1
+    Fc = np.asarray(F, dtype=np.double)[idx]
+    n_obj = Fc.shape[1]
+    gaps = np.empty_like(Fc)
+    for j in range(n_obj):
+        order = np.lexsort((Fc[:, j], seg))  # stable within a front, as pymoo's mergesort
+        v = Fc[order, j]
+        prev = np.empty_like(v)
+        prev[1:] = v[:-1]
+        prev[starts] = -np.inf
+        nxt = np.empty_like(v)
+        nxt[:-1] = v[1:]
+        nxt[ends] = np.inf
+        norm = np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)
+        norm[norm == 0] = np.nan
+        to_last = (v - prev) / norm[seg]
+        to_next = (nxt - v) / norm[seg]
+        to_last[np.isnan(to_last)] = 0.0
+        to_next[np.isnan(to_next)] = 0.0
+        gaps[order, j] = to_last + to_next
+    cd = np.sum(gaps, axis=1) / n_obj
+    for k, (a, b) in zip(big, zip(starts, ends + 1, strict=True), strict=True):
+        out[k] = cd[a:b]
+    return out
 
 
 def _plain(op: Any, base: type[Crossover] | type[Mutation]) -> bool:
@@ -166,15 +197,14 @@ class ArrayMating(Mating):
         return np.where(mutate[:, None], Xm, Xc)
 
     def _unique(self, new: np.ndarray, X: np.ndarray, off: np.ndarray) -> np.ndarray:
-        """DefaultDuplicateElimination.do(new, pop, off): against itself, the parents, the rest."""
+        """DefaultDuplicateElimination.do(new, pop, off): the rows of new with no earlier row of
+        new, no parent and no offspring so far within epsilon. pymoo filters in three steps;
+        whether a row goes depends on that row's distances alone, so one cdist decides alike."""
         eps = self.eliminate_duplicates.epsilon
-        new = new[~duplicate_rows(new, None, eps)]
-        for other in (X, off):
-            if len(other) > 0:
-                if len(new) == 0:
-                    break
-                new = new[~duplicate_rows(new, other, eps)]
-        return new
+        close = cdist(new, np.concatenate([new, X, off])) <= eps
+        n = len(new)
+        dup = np.tril(close[:, :n], k=-1).any(axis=1) | close[:, n:].any(axis=1)
+        return new[~dup]
 
 
 def set_evaluated(pop: Population, out: dict[str, Any]) -> None:
@@ -225,6 +255,12 @@ class ArrayRankAndCrowding(RankAndCrowding):
     def applies(self, problem: Any) -> bool:
         return problem.n_eq_constr == 0 and problem.has_constraints()
 
+    @property
+    def default_crowding(self) -> bool:
+        """Whether the crowding is pymoo's default 'cd', which crowding_distances computes."""
+        c = self.crowding_func
+        return type(c) is FunctionalDiversity and c.function is calc_crowding_distance and not c.filter_out_duplicates
+
     @default_random_state
     def do(self, problem, pop, *args, n_survive=None, random_state=None, return_indices=False, **kwargs):
         if len(pop) == 0 or return_indices or not self.applies(problem):
@@ -263,14 +299,17 @@ class ArrayRankAndCrowding(RankAndCrowding):
         survivors: list[int] = []
         rank = np.full(len(F), -1)
         crowding = np.full(len(F), np.nan)
-        for k, front in enumerate(self.nds.do(F, n_stop_if_ranked=n_survive)):
+        fronts = self.nds.do(F, n_stop_if_ranked=n_survive)
+        # pymoo's 'cd' takes no notice of n_remove: all fronts at once
+        cds = crowding_distances(F, fronts) if self.default_crowding else [None] * len(fronts)
+        for k, front in enumerate(fronts):
             keep = np.arange(len(front))
             if len(survivors) + len(keep) > n_survive:
                 n_remove = len(survivors) + len(front) - n_survive
-                cd = self.crowding_func.do(F[front, :], n_remove=n_remove)
+                cd = self.crowding_func.do(F[front, :], n_remove=n_remove) if cds[k] is None else cds[k]
                 keep = randomized_argsort(cd, order='descending', method='numpy', random_state=random_state)[:-n_remove]
             else:
-                cd = self.crowding_func.do(F[front, :], n_remove=0)
+                cd = self.crowding_func.do(F[front, :], n_remove=0) if cds[k] is None else cds[k]
             rank[front] = k
             crowding[front] = cd
             survivors.extend(front[keep])
@@ -295,11 +334,11 @@ def seeded_survivors(problem: Any, X: np.ndarray, n_survive: int, random_state: 
     """An evaluated population of the rows of X that NSGA-II's survival keeps, the same as
     ArrayRankAndCrowding().do(problem, evaluated Population(X)), making individuals only for those."""
     survival = ArrayRankAndCrowding()
-    out = problem.evaluate(X, return_values_of=['F', 'G', 'H'], return_as_dictionary=True)
-    if not survival.applies(problem) or out.get('G') is None:
+    if not survival.applies(problem):
         pop = new_population(X)
         ArrayEvaluator().eval(problem, pop)
         return survival.do(problem, pop, n_survive=n_survive, random_state=random_state)
+    out = problem.evaluate(X, return_values_of=['F', 'G', 'H'], return_as_dictionary=True)
     F = np.asarray(out['F'], dtype=float)
     cv = default_cv(np.asarray(out['G'], dtype=float))
     order, rank, crowding = survival.select(F, cv, n_survive, random_state)

@@ -29,8 +29,8 @@ from fivebar_packing.synthesis.nsga_arrays import (
     ArrayNSGA2,
     ArrayRankAndCrowding,
     array_binary_tournament,
+    crowding_distances,
     default_cv,
-    duplicate_rows,
 )
 from fivebar_packing.synthesis.problems import (
     Stage1Choice,
@@ -177,20 +177,41 @@ def test_mating_other_configurations_go_to_pymoo():
 
 
 @SEEDED
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 30), rows=st.sampled_from([None, 1, 3]),
-       m=st.integers(0, 20), nan=st.booleans())
-def test_duplicates_as_pymoo(seed, n, rows, m, nan):
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 30), rows=st.sampled_from([None, 1, 3]),
+       n_parents=st.integers(1, 20), n_off=st.integers(0, 20), nan=st.booleans())
+def test_duplicates_as_pymoo(seed, n, rows, n_parents, n_off, nan):
+    """The mating's one-pass elimination against pymoo's three (itself, the parents, the rest)."""
     rng = np.random.default_rng(seed)
-    X = rng.random((rows or n, 3))[rng.integers(0, rows or n, n)]
-    X[rng.random(X.shape) < 0.2] += 1e-17  # within pymoo's epsilon of the original or not
+    pool = rng.random((rows or n, 3))
+    new = pool[rng.integers(0, len(pool), n)]
+    new[rng.random(new.shape) < 0.2] += 1e-17  # within pymoo's epsilon of the original or not
     if nan:
-        X[0, 0] = np.nan
-    other = np.concatenate([X[rng.integers(0, n, m // 2)], rng.random((m - m // 2, 3))])
-    dup = DefaultDuplicateElimination()
-    pop, pop_other = Population.new(X=X), Population.new(X=other)
-    assert np.array_equal(duplicate_rows(X, None, dup.epsilon), dup._do(pop, None, np.full(n, False)))
-    if m:
-        assert np.array_equal(duplicate_rows(X, other, dup.epsilon), dup._do(pop, pop_other, np.full(n, False)))
+        new[0, 0] = np.nan
+    parents = np.concatenate([new[rng.integers(0, n, n_parents // 2)], rng.random((n_parents - n_parents // 2, 3))])
+    off = np.concatenate([pool[rng.integers(0, len(pool), n_off // 2)], rng.random((n_off - n_off // 2, 3))])
+    theirs = DefaultDuplicateElimination().do(Population.new(X=new), Population.new(X=parents),
+                                              Population.new(X=off) if n_off else Population.empty())
+    ours = ArrayNSGA2().mating._unique(new, parents, off.reshape(-1, 3))
+    assert np.array_equal(ours, theirs.get('X').reshape(-1, 3), equal_nan=True)
+
+
+@pytest.mark.filterwarnings('ignore:invalid value:RuntimeWarning')  # inf - inf, as in pymoo's own
+@SEEDED
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 60), n_obj=st.integers(2, 4), levels=st.integers(1, 6),
+       special=st.sampled_from([None, np.inf, -np.inf]))
+def test_crowding_distances_are_pymoos(seed, n, n_obj, levels, special):
+    rng = np.random.default_rng(seed)
+    F = rng.integers(0, levels, (n, n_obj)) + rng.choice([0.0, 0.25], (n, n_obj))
+    if special is not None:
+        F[rng.random(F.shape) < 0.05] = special
+    survival = RankAndCrowding()
+    # Fronts of any sizes and order (pymoo's crowding does not look at dominance; and its sorting,
+    # moocore's pareto_rank, crashes on -inf with three objectives or more).
+    cuts = np.sort(rng.choice(np.arange(1, n), size=min(n - 1, int(rng.integers(0, 6))), replace=False))
+    fronts = np.split(rng.permutation(n), cuts) + [np.arange(min(n, 2))]
+    for front, cd in zip(fronts, crowding_distances(F, fronts), strict=True):
+        expected = survival.crowding_func.do(F[front, :])
+        assert np.array_equal(cd, expected, equal_nan=True), (front, cd, expected)
 
 
 @SEEDED
