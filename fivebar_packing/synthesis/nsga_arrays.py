@@ -5,9 +5,11 @@ pymoo keeps a population as an array of Individual objects and reads every value
 Individual.get (hasattr, getattr), one individual and one key at a time, in its tournament,
 crossover, mutation, repair, duplicate elimination, evaluator and survival: for our vectorised
 problems that cost twice the evaluations. Here each population is read once into arrays and
-pymoo's own operator kernels (SBX._do, PM._do, random_permutations, cdist) do the numerics, so
-pymoo stays the optimiser. Each piece falls back to pymoo's own code where it is configured in
-a way these shortcuts do not cover.
+pymoo's own operator kernels (SBX._do, PM._do, random_permutations, cdist, the non-dominated
+sorting) do the numerics, so pymoo stays the optimiser; what is done here on arrays (the
+tournament's comparisons, the constraint violation, the crowding distance of all fronts at once)
+repeats pymoo's float operations on the same operands. Each piece falls back to pymoo's own code
+where it is configured in a way these shortcuts do not cover.
 """
 
 from __future__ import annotations
