@@ -23,6 +23,7 @@ from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
 from pymoo.util.misc import random_permutations
 
 from fivebar_packing.linkage.path import default_points_file, load_points
+from fivebar_packing.synthesis import nsga_arrays
 from fivebar_packing.synthesis.nsga_arrays import (
     ArrayEvaluator,
     ArrayMating,
@@ -251,6 +252,27 @@ def test_evaluator_sets_what_pymoo_sets():
             assert np.array_equal(getattr(x, key), getattr(y, key))
             assert x.get(key).flags['OWNDATA']
         assert x.evaluated == y.evaluated and x.data == y.data
+
+
+def test_run_nsga2_takes_the_array_path(monkeypatch):
+    """run_nsga2 runs the array pieces (not pymoo's fallbacks), and stock=True none of them."""
+    calls = {'offspring': 0, 'crowding': 0}
+    offspring, crowding = ArrayMating._offspring, nsga_arrays.crowding_distances
+
+    def counted_offspring(self, *args):
+        calls['offspring'] += 1
+        return offspring(self, *args)
+
+    def counted_crowding(*args):
+        calls['crowding'] += 1
+        return crowding(*args)
+
+    monkeypatch.setattr(ArrayMating, '_offspring', counted_offspring)
+    monkeypatch.setattr(nsga_arrays, 'crowding_distances', counted_crowding)
+    run_nsga2(Stage1Problem(PATH, TINY), TINY, 'stage1', stock=True)
+    assert calls == {'offspring': 0, 'crowding': 0}
+    run_nsga2(Stage1Problem(PATH, TINY), TINY, 'stage1')
+    assert calls['offspring'] >= TINY.n_gen - 1 and calls['crowding'] >= TINY.n_gen
 
 
 def _fronts_equal(a, b):
