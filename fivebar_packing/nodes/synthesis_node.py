@@ -147,6 +147,21 @@ def worker_context() -> Any:
     return ctx
 
 
+def _worker_entry(target: Callable[[cell.CellRequest, Any], None], env: dict[str, str], nice: int,
+                  req: cell.CellRequest, out: Any) -> None:
+    """A worker's first steps: this node's environment as it was when the resynthesis was asked
+    for (a fork server's children inherit the server's, from the node's start) and the nice
+    value it asked for (the server's, unless that was changed since); then target."""
+    os.environ.clear()
+    os.environ.update(env)
+    try:
+        if nice != os.nice(0):
+            os.nice(nice - os.nice(0))
+    except OSError:  # lowering it needs privileges: it stays where the server put it
+        pass
+    target(req, out)
+
+
 def _end_worker(proc: mp.process.BaseProcess) -> None:
     """Wait for a worker that was told to end (or has ended); kill it if SIGTERM is not enough."""
     proc.join(timeout=5.0)
@@ -330,7 +345,9 @@ class SynthesisNode(Node):
         self._queue = self._ctx.Queue()
         # Not daemonic: the worker runs its own pool of processes (pipeline._Jobs), which a
         # daemonic process may not; destroy_node ends it instead.
-        proc = self._ctx.Process(target=type(self).worker_target, args=(req, self._queue), daemon=False)
+        nice = min(19, os.nice(0) + worker_nice())
+        proc = self._ctx.Process(target=_worker_entry, daemon=False,
+                                 args=(type(self).worker_target, dict(os.environ), nice, req, self._queue))
         try:
             _niced(proc.start)
         except OSError as exc:

@@ -70,3 +70,22 @@ def test_cancel_stops_the_worker_and_keeps_the_mechanism_then_a_resynthesis_runs
     assert done.success, done.message
     wait_for(lambda: _fractions(progress) and _fractions(progress)[-1] == 1.0, 30.0, 'fraction 1 at the end')
     assert (tmp_path / 'state' / 'state.json').is_file()
+
+
+class NiceReportingNode(SynthesisNode):
+    worker_target = staticmethod(synthesis_workers.nice_worker)
+
+
+def test_the_worker_runs_niced_with_the_nodes_environment_of_the_call(harness, tmp_path, monkeypatch):
+    """Workers come from a fork server started with the (first) node: each still runs at
+    WORKER_NICE below the node and sees the environment as it is at the call, not at the start."""
+    from fivebar_packing.nodes.synthesis_node import worker_nice
+
+    overrides = [Parameter('state_dir', value=str(tmp_path / 'state'))]
+    harness.add(NiceReportingNode(context=harness.context, parameter_overrides=overrides))
+    probe = harness.probe('caller')
+    for mark in ('first', 'second'):
+        monkeypatch.setenv('FIVEBAR_TEST_MARK', mark)
+        res = harness.call(probe, Trigger, '/fivebar/synthesis/resynthesize', timeout=120.0)
+        assert not res.success
+        assert f'worker nice {min(19, os.nice(0) + worker_nice())}, FIVEBAR_TEST_MARK={mark}' in res.message

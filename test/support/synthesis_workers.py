@@ -30,3 +30,8 @@ def _run(req: cell.CellRequest, progress: Any) -> dict[str, Any]:
 
 def staged_worker(req: cell.CellRequest, queue: Any) -> None:
     cell.worker_main(req, queue, run=_run)
+
+
+def nice_worker(req: cell.CellRequest, queue: Any) -> None:
+    """Reports the nice value and one environment variable it runs with, as the outcome."""
+    queue.put(('error', f"worker nice {os.nice(0)}, FIVEBAR_TEST_MARK={os.environ.get('FIVEBAR_TEST_MARK')}"))
