@@ -8,8 +8,10 @@ streamable cycle with its P/M/N events.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from ..linkage.kinematics import Mechanism, dyad_inverse
 from ..linkage.path import DesiredPath, bounds_from_path, same_as_next
@@ -32,9 +34,24 @@ class CrankProfile:
     rmse_budget_mm: float
 
 
+@cache
+def _blas() -> ThreadpoolController:
+    return ThreadpoolController()  # scans the loaded libraries: once
+
+
 def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: np.ndarray,
                 settings: splines.ProfileSettings) -> CrankProfile:
     """Time allocation, relaxed fit at the secondary points and dense sampling of both cranks."""
+    # The fit's linear algebra is small (at most a few hundred unknowns). OpenBLAS threads the
+    # ~100x100 solves of the relaxation and L-BFGS-B's BLAS calls, and their start-up and
+    # hand-offs cost several times the work, more so on a loaded machine; on one thread the
+    # same kernels give the same results to the bit (bench/fit_bench.py compares them).
+    with _blas().limit(limits=1, user_api='blas'):
+        return _fit_profile(path, mech, theta1, theta5, settings)
+
+
+def _fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: np.ndarray,
+                 settings: splines.ProfileSettings) -> CrankProfile:
     knots = splines.make_knots(path, settings)
     winds = (splines.winding(theta1), splines.winding(theta5))
     pok = knots.point_of_knot
