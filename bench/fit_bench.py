@@ -160,10 +160,11 @@ def main() -> int:
             th = [t for r in runs['head'] for t in r[i]['times']]
             b, h = runs['base'][0][i], runs['head'][0][i]
             same = all(np.array_equal(b['arrays'][k], h['arrays'][k]) for k in b['arrays'])
-            rows.append(dict(case=case['name'], base_best_s=min(tb), head_best_s=min(th),
-                             base_median_s=statistics.median(tb), head_median_s=statistics.median(th),
-                             speedup_best=min(tb) / min(th), speedup_median=statistics.median(tb) / statistics.median(th),
-                             profile_identical=same, profile_max_diff_rad=0.0 if same else _max_diff(b['arrays'], h['arrays']),
+            mb, mh = statistics.median(tb), statistics.median(th)
+            rows.append(dict(case=case['name'], base_best_s=min(tb), head_best_s=min(th), base_median_s=mb,
+                             head_median_s=mh, speedup_best=min(tb) / min(th), speedup_median=mb / mh,
+                             profile_identical=same,
+                             profile_max_diff_rad=0.0 if same else _max_diff(b['arrays'], h['arrays']),
                              metrics_identical=b['metrics'] == h['metrics']))
         total_b = sum(statistics.median([t for r in runs['base'] for t in r[i]['times']]) for i in range(len(cases)))
         total_h = sum(statistics.median([t for r in runs['head'] for t in r[i]['times']]) for i in range(len(cases)))

@@ -145,30 +145,70 @@ def _continue_branches(cand: np.ndarray, valid: np.ndarray, start: np.ndarray) -
     each shifted by whole turns to the previous ones, from start; None where none is valid or
     the nearest jumps by more than 0.25 rad.
 
-    Sequential by nature: a loop over Python floats, which costs a tenth of the same loop on
-    numpy rows (the same IEEE operations, so the same angles to the bit).
+    Sequential by nature, but the branch seldom changes: each run of rows is predicted along the
+    branch last taken, then every row of it is checked against the rule (_step_rows) in one
+    vectorised step, which takes the rows up to the first that the prediction gets wrong; that
+    row is stepped on its own (_step_row: its predecessor is right), and a new run starts after
+    it. The checks are the rule's IEEE operations, so the angles are those of a row-by-row loop
+    to the bit.
     """
-    two_pi = 2 * np.pi
-    inf = float('inf')
-    rows = cand.tolist()
-    oks = valid.tolist()
-    p0, p1 = (float(v) for v in start)
-    out = []
-    for row, ok in zip(rows, oks, strict=True):
-        best, b0, b1 = inf, 0.0, 0.0
-        for (c0, c1), good in zip(row, ok, strict=True):
-            if not good:
-                continue
-            c0 += two_pi * round((p0 - c0) / two_pi)
-            c1 += two_pi * round((p1 - c1) / two_pi)
-            jump = max(abs(c0 - p0), abs(c1 - p1))
-            if jump < best:
-                best, b0, b1 = jump, c0, c1
-        if best > 0.25:  # none valid (inf), or a jump
+    m = cand.shape[0]
+    out = np.empty((m, 2))
+    prev = np.array(start, dtype=float)
+    i, run = 0, 64
+    while i < m:
+        k = _step_row(cand[i], valid[i], prev)
+        if k is None:
             return None
-        p0, p1 = b0, b1
-        out.append((b0, b1))
-    return np.array(out)
+        prev = out[i] = cand[i, k] + _TWO_PI * _turns(prev - cand[i, k])
+        i += 1
+        if i == m:
+            break
+        # The run predicted along branch k: whole turns from row to row as the branch wraps.
+        j = min(m, i + run)
+        r = cand[i:j, k]
+        n = _turns(prev - r[0]) + np.concatenate([np.zeros((1, 2)), np.cumsum(_turns(r[:-1] - r[1:]), axis=0)])
+        pred = r + _TWO_PI * n
+        prevs = np.concatenate([prev[None], pred[:-1]])
+        got, best = _step_rows(cand[i:j], valid[i:j], prevs)
+        right = (best <= 0.25) & (got == pred).all(axis=1)
+        f = int(np.argmin(right)) if not right.all() else right.size
+        out[i:i + f] = pred[:f]
+        i += f
+        if f:
+            prev = out[i - 1]
+        # Row i (where the prediction failed) is stepped on its own next: the branch changes
+        # there. Runs grow while predictions hold and restart short where they do not.
+        run = 2 * run if f == right.size else 16
+    return out
+
+
+_TWO_PI = 2 * np.pi
+
+
+def _turns(x: np.ndarray) -> np.ndarray:
+    """round(x / 2 pi), ties to even as Python's round, as +0.0 where Python's int would be 0."""
+    return np.round(x / _TWO_PI) + 0.0
+
+
+def _step_row(cand: np.ndarray, valid: np.ndarray, prev: np.ndarray) -> int | None:
+    """Which of one row's candidates (4, 2) is nearest prev (2,) after whole turns, or None."""
+    shifted = cand + _TWO_PI * _turns(prev - cand)
+    jump = np.where(valid, np.abs(shifted - prev).max(axis=1), np.inf)
+    k = int(np.argmin(jump))  # the first of equals
+    if np.isnan(jump[k]):
+        raise ValueError('crank angle candidate is not a number')
+    return None if jump[k] > 0.25 else k
+
+
+def _step_rows(cand: np.ndarray, valid: np.ndarray, prevs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """_step_row for many rows (n, 4, 2) at once, each from its own previous angles (n, 2): the
+    angles taken (n, 2) and their jumps (n,) (inf: none valid)."""
+    shifted = cand + _TWO_PI * _turns(prevs[:, None, :] - cand)
+    jump = np.where(valid, np.abs(shifted - prevs[:, None, :]).max(axis=2), np.inf)
+    k = np.argmin(jump, axis=1)
+    rows = np.arange(cand.shape[0])
+    return shifted[rows, k], jump[rows, k]
 
 
 SINGULAR_PROBE = np.array([1e-3, 4e-3])  # sigma values where the growth from a stop is measured
