@@ -224,6 +224,80 @@ def solve_moments_full(layout: SplineLayout, h: np.ndarray, delta: np.ndarray,
     return np.linalg.solve(A, moment_rhs(layout, h, delta)).transpose(0, 2, 1)
 
 
+@dataclass(frozen=True)
+class MomentBlocks:
+    """The moment equations as independent blocks for one stacked solve: the stretches between
+    stops (one block, the whole system, in the periodic case), each padded to the largest with
+    identity rows. Positions are flat indices into the padded moments (n_blocks * size).
+
+    LAPACK's LU of the block-diagonal matrix does on each block what it does on that block alone:
+    the other blocks add exact zeros to its updates and never win a pivot search. So the stacked
+    solve gives the dense one's moments to the bit, at a fraction of its cost.
+    """
+
+    n_blocks: int
+    size: int
+    at: np.ndarray  # (U,) position of each moment
+    left: np.ndarray  # (K,) position of each step's start moment
+    right: np.ndarray  # (K,) ... and of its end moment
+    diag_left: np.ndarray  # (K,) flat indices into the (n_blocks, size, size) matrices
+    diag_right: np.ndarray
+    upper: np.ndarray  # (left, right) entries
+    lower: np.ndarray  # (right, left) entries
+    padding: np.ndarray  # the padded rows' diagonal entries
+
+
+def moment_blocks(layout: SplineLayout) -> MomentBlocks:
+    U = layout.n_moments
+    linked = np.zeros(U, dtype=bool)  # moment u is coupled to moment u - 1 by a step
+    steps = set(zip(layout.left.tolist(), layout.right.tolist(), strict=True))
+    linked[1:] = [(u - 1, u) in steps for u in range(1, U)]
+    block = np.cumsum(~linked) - 1
+    first = np.flatnonzero(~linked)
+    local = np.arange(U) - first[block]
+    n, size = int(block[-1]) + 1, int(local.max()) + 1
+    at = block * size + local
+    used = np.zeros(n * size, dtype=bool)
+    used[at] = True
+    pad = np.flatnonzero(~used)
+    L, R = layout.left, layout.right
+
+    def entry(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        return block[i] * size * size + local[i] * size + local[j]
+
+    return MomentBlocks(n_blocks=n, size=size, at=at, left=at[L], right=at[R], diag_left=entry(L, L),
+                        diag_right=entry(R, R), upper=entry(L, R), lower=entry(R, L),
+                        padding=(pad // size) * size * size + (pad % size) * (size + 1))
+
+
+def block_matrix(mb: MomentBlocks, h: np.ndarray) -> np.ndarray:
+    """moment_matrix's blocks for step times h (B, K): (B, n_blocks, size, size), the same values."""
+    A = np.zeros((h.shape[0], mb.n_blocks * mb.size * mb.size))
+    A[:, mb.diag_left] += 2 * h
+    A[:, mb.diag_right] += 2 * h
+    A[:, mb.upper] += h
+    A[:, mb.lower] += h
+    A[:, mb.padding] = 1.0
+    return A.reshape(h.shape[0], mb.n_blocks, mb.size, mb.size)
+
+
+def block_rhs(mb: MomentBlocks, h: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """moment_rhs in the padded positions, (B, C, n_blocks * size), the same values."""
+    slope = delta[None, :, :] / h[:, None, :]
+    rhs = np.zeros((h.shape[0], delta.shape[0], mb.n_blocks * mb.size))
+    rhs[:, :, mb.left] += 6 * slope
+    rhs[:, :, mb.right] -= 6 * slope
+    return rhs
+
+
+def block_solve(mb: MomentBlocks, A: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solution (B, C, n_blocks * size) of the blocks A (B, n_blocks, size, size) for right-hand
+    sides rhs (B, C, n_blocks * size) in the padded positions (zero in the padding)."""
+    B, C = rhs.shape[:2]
+    x = np.linalg.solve(A, rhs.reshape(B, C, mb.n_blocks, mb.size).transpose(0, 2, 3, 1))
+    return x.transpose(0, 3, 1, 2).reshape(B, C, mb.n_blocks * mb.size)
+
+
 def solve_moments(layout: SplineLayout, h: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Second derivatives at both ends of every step, m0 and m1 of shape (B, C, K)."""
     m = solve_moments_full(layout, h, delta)

@@ -19,14 +19,17 @@ from ..linkage.kinematics import count_reversals
 from .splines import (
     RIDGE_MM_PER_RAD,
     Knots,
+    MomentBlocks,
     SplineLayout,
     Timeline,
+    block_matrix,
+    block_rhs,
+    block_solve,
     direction_masks,
     fit_splines,
     knot_steps,
-    moment_matrix,
+    moment_blocks,
     reference_scales,
-    solve_moments_full,
     spline_layout,
 )
 
@@ -39,53 +42,87 @@ MIN_SPEED_FRACTION = 0.2
 
 
 @dataclass(frozen=True)
+class _Model:
+    """What the smoothness cost of one knot layout, angle steps and cycle needs besides the step
+    times: set up once for the many step times an optimisation tries."""
+
+    blocks: MomentBlocks
+    delta: np.ndarray  # (C, K)
+    abs_delta: np.ndarray
+    floor: np.ndarray  # (C, K) MIN_SPEED_FRACTION |delta|: the speed floor times the step time
+    mean_v2: np.ndarray  # (1, C) squared mean velocity (winds / T)^2
+    cycle_s: float
+    acc_cap: float | None
+    direction: np.ndarray  # (C, K)
+    mask: np.ndarray  # (C, K, 3)
+
+
+def _model(layout: SplineLayout, delta: np.ndarray, winds: np.ndarray, cycle_s: float, acc_cap: float | None,
+           masks: tuple[np.ndarray, np.ndarray] | None = None) -> _Model:
+    d, mask = direction_masks(delta) if masks is None else masks
+    abs_delta = np.abs(delta)
+    return _Model(blocks=moment_blocks(layout), delta=delta, abs_delta=abs_delta,
+                  floor=MIN_SPEED_FRACTION * abs_delta, mean_v2=(winds[None, :] / cycle_s) ** 2, cycle_s=cycle_s,
+                  acc_cap=acc_cap, direction=d, mask=mask)
+
+
+@dataclass(frozen=True)
 class _CostParts:
     """The smoothness cost of a batch of step times and what its gradient needs."""
 
     cost: np.ndarray  # (B,)
-    A: np.ndarray  # (B, U, U) the moment equations' matrix
-    m: np.ndarray  # (B, C, U) moments
-    m0: np.ndarray  # (B, C, K)
-    m1: np.ndarray
+    A: np.ndarray  # (B, n_blocks, size, size) the moment equations' blocks
+    m0: np.ndarray  # (B, C, K) moments at the start of each step
+    m1: np.ndarray  # ... and at its end
+    m_sum: np.ndarray  # 2 m0 + m1
+    m_diff: np.ndarray  # m1 - m0
+    abs_m0: np.ndarray
+    abs_m1: np.ndarray
     b: np.ndarray  # velocity on a step: omega(u) = b + p u + q u^2, u in [0, 1]
     p: np.ndarray
     q: np.ndarray
+    v2: np.ndarray  # int_0^1 omega^2 du
+    a2: np.ndarray  # 3 int_0^1 alpha^2 du
     u_ext: np.ndarray  # where omega has its extremum inside the step (clipped to the step)
+    u_ext2: np.ndarray  # its square
     short: np.ndarray  # (B, C, K, 3) speed below the floor, where the direction is prescribed
-    direction: np.ndarray  # (C, K)
     over: np.ndarray  # (B, C, K) knot acceleration above the cap
 
 
-def _cost_parts(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
-                acc_cap: float | None, masks: tuple[np.ndarray, np.ndarray] | None = None) -> _CostParts:
-    A = moment_matrix(layout, h)
-    m = solve_moments_full(layout, h, delta, A)
-    m0, m1 = m[:, :, layout.left], m[:, :, layout.right]
+def _cost_parts(model: _Model, h: np.ndarray) -> _CostParts:
+    mb, delta = model.blocks, model.delta
+    A = block_matrix(mb, h)
+    m = block_solve(mb, A, block_rhs(mb, h, delta))
+    m0, m1 = m[:, :, mb.left], m[:, :, mb.right]
     hh = h[:, None, :]
-    b = delta[None] / hh - hh * (2 * m0 + m1) / 6
+    m_sum, m_diff = 2 * m0 + m1, m1 - m0
+    b = delta[None] / hh - hh * m_sum / 6
     p = m0 * hh
-    q = (m1 - m0) * hh / 2
-    int_v2 = (hh * (b**2 + p**2 / 3 + q**2 / 5 + b * p + 2 * b * q / 3 + p * q / 2)).sum(axis=2)
-    int_a2 = (hh * (m0**2 + m0 * m1 + m1**2) / 3).sum(axis=2)
-    T = cycle_s
-    var_v = int_v2 / T - (winds[None, :] / T) ** 2
+    q = m_diff * hh / 2
+    v2 = b**2 + p**2 / 3 + q**2 / 5 + b * p + 2 * b * q / 3 + p * q / 2
+    a2 = m0**2 + m0 * m1 + m1**2
+    int_v2 = (hh * v2).sum(axis=2)
+    int_a2 = (hh * a2 / 3).sum(axis=2)
+    T = model.cycle_s
+    var_v = int_v2 / T - model.mean_v2
     var_a = int_a2 / T
     vs, as_ = reference_scales(T)
     cost = (var_v / vs**2 + var_a / as_**2).sum(axis=1)
-    d, mask = direction_masks(delta) if masks is None else masks
     with np.errstate(divide='ignore', invalid='ignore'):
         u_ext = np.clip(np.where(q != 0, -p / (2 * q), 0.0), 0.0, 1.0)
-    v = np.stack([b, b + p + q, b + p * u_ext + q * u_ext**2], axis=-1) * d[None, ..., None]
-    floor = MIN_SPEED_FRACTION * np.abs(delta)[None, ..., None] / hh[..., None]
-    short = np.minimum(v - floor, 0.0) * mask[None]
+    u_ext2 = u_ext**2
+    v = np.stack([b, b + p + q, b + p * u_ext + q * u_ext2], axis=-1) * model.direction[None, ..., None]
+    floor = model.floor[None, ..., None] / hh[..., None]
+    short = np.minimum(v - floor, 0.0) * model.mask[None]
     cost += REVERSAL_PENALTY * (short**2).sum(axis=(1, 2, 3)) / vs**2
+    abs_m0, abs_m1 = np.abs(m0), np.abs(m1)
     over = np.zeros_like(m0)
-    if acc_cap is not None:
+    if model.acc_cap is not None:
         # A cubic's acceleration is linear on each piece: its peaks are the knot moments.
-        over = np.maximum(np.maximum(np.abs(m0), np.abs(m1)) - acc_cap, 0.0)
+        over = np.maximum(np.maximum(abs_m0, abs_m1) - model.acc_cap, 0.0)
         cost += REVERSAL_PENALTY * (over**2).sum(axis=(1, 2)) / as_**2
-    return _CostParts(cost=cost, A=A, m=m, m0=m0, m1=m1, b=b, p=p, q=q, u_ext=u_ext, short=short, direction=d,
-                      over=over)
+    return _CostParts(cost=cost, A=A, m0=m0, m1=m1, m_sum=m_sum, m_diff=m_diff, abs_m0=abs_m0, abs_m1=abs_m1,
+                      b=b, p=p, q=q, v2=v2, a2=a2, u_ext=u_ext, u_ext2=u_ext2, short=short, over=over)
 
 
 def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray,
@@ -97,7 +134,7 @@ def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.nd
     scaled by the paper's figures; plus the reversal penalty (speed below a floor on steps where
     the direction is prescribed) and the penalty on knot accelerations above acc_cap.
     """
-    return _cost_parts(layout, h, delta, winds, cycle_s, acc_cap).cost
+    return _cost_parts(_model(layout, delta, winds, cycle_s, acc_cap), h).cost
 
 
 def timing_cost_grad(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
@@ -109,41 +146,49 @@ def timing_cost_grad(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, win
     adjoint solve A lambda = d cost / d m (A is symmetric), not from a solve per step.
     masks: direction_masks(delta), which a caller that keeps delta may compute once.
     """
-    c = _cost_parts(layout, h[None], delta, winds, cycle_s, acc_cap, masks)
-    m, m0, m1, b, p, q, u = c.m[0], c.m0[0], c.m1[0], c.b[0], c.p[0], c.q[0], c.u_ext[0]
-    T = cycle_s
+    return _cost_grad(_model(layout, delta, winds, cycle_s, acc_cap, masks), h)
+
+
+def _cost_grad(model: _Model, h: np.ndarray) -> tuple[float, np.ndarray]:
+    c = _cost_parts(model, h[None])
+    m0, m1, b, p, q, u, u2 = c.m0[0], c.m1[0], c.b[0], c.p[0], c.q[0], c.u_ext[0], c.u_ext2[0]
+    delta, mb = model.delta, model.blocks
+    T = model.cycle_s
     vs, as_ = reference_scales(T)
     wv, wa = 1.0 / (T * vs**2), 1.0 / (T * as_**2)
+    wvh, wah = wv * h, wa * h
     # Upstream gradients per step (C, K): d cost / d b, p, q, and h, m0, m1 directly.
-    g_b = wv * h * (2 * b + p + 2 * q / 3)
-    g_p = wv * h * (2 * p / 3 + b + q / 2)
-    g_q = wv * h * (2 * q / 5 + 2 * b / 3 + p / 2)
-    g_h = wv * (b**2 + p**2 / 3 + q**2 / 5 + b * p + 2 * b * q / 3 + p * q / 2) + wa * (m0**2 + m0 * m1 + m1**2) / 3
-    g_m0 = wa * h * (2 * m0 + m1) / 3
-    g_m1 = wa * h * (m0 + 2 * m1) / 3
+    g_b = wvh * (2 * b + p + 2 * q / 3)
+    g_p = wvh * (2 * p / 3 + b + q / 2)
+    g_q = wvh * (2 * q / 5 + 2 * b / 3 + p / 2)
+    g_h = wv * c.v2[0] + wa * c.a2[0] / 3
+    m_sum, m_sum1 = c.m_sum[0], m0 + 2 * m1
+    g_m0 = wah * m_sum / 3
+    g_m1 = wah * m_sum1 / 3
     # Reversal penalty. At an inner extremum d omega / d u = 0, so u_ext's own change adds nothing.
-    g_s = 2 * REVERSAL_PENALTY * c.short[0] / vs**2 * c.direction[..., None]  # (C, K, 3), d cost / d v
+    g_v = 2 * REVERSAL_PENALTY * c.short[0] / vs**2  # (C, K, 3), d cost / d (signed) v
+    g_s = g_v * model.direction[..., None]  # d cost / d v
     g_b += g_s.sum(axis=-1)
     g_p += g_s[..., 1] + g_s[..., 2] * u
-    g_q += g_s[..., 1] + g_s[..., 2] * u**2
-    g_h += (2 * REVERSAL_PENALTY * c.short[0] / vs**2).sum(axis=-1) * MIN_SPEED_FRACTION * np.abs(delta) / h**2
-    if acc_cap is not None:
+    g_q += g_s[..., 1] + g_s[..., 2] * u2
+    h2 = h**2
+    g_h += g_v.sum(axis=-1) * MIN_SPEED_FRACTION * model.abs_delta / h2
+    if model.acc_cap is not None:
         g_o = 2 * REVERSAL_PENALTY * c.over[0] / as_**2
-        first = np.abs(m0) >= np.abs(m1)
+        first = c.abs_m0[0] >= c.abs_m1[0]
         g_m0 += np.where(first, g_o * np.sign(m0), 0.0)
         g_m1 += np.where(first, 0.0, g_o * np.sign(m1))
     # b, p, q from h, m0, m1.
-    g_h += g_b * (-delta / h**2 - (2 * m0 + m1) / 6) + g_p * m0 + g_q * (m1 - m0) / 2
+    g_h += g_b * (-delta / h2 - m_sum / 6) + g_p * m0 + g_q * c.m_diff[0] / 2
     g_m0 += g_b * (-h / 3) + g_p * h - g_q * h / 2
     g_m1 += g_b * (-h / 6) + g_q * h / 2
-    L, R = layout.left, layout.right
-    g_m = np.zeros_like(m)
-    g_m[:, L] += g_m0  # each of L and R holds a moment once
-    g_m[:, R] += g_m1
-    lam = np.linalg.solve(c.A[0], g_m.T).T  # (C, U)
+    g_m = np.zeros((1, delta.shape[0], mb.n_blocks * mb.size))
+    g_m[0][:, mb.left] += g_m0  # each position holds a moment once
+    g_m[0][:, mb.right] += g_m1
+    lam = block_solve(mb, c.A, g_m)[0]  # (C, padded moments)
     # d cost / d h_k through m: lambda . (d r / d h_k - d A / d h_k m).
-    lL, lR, mL, mR = lam[:, L], lam[:, R], m[:, L], m[:, R]
-    g_h += -6 * delta / h**2 * (lL - lR) - (lL * (2 * mL + mR) + lR * (2 * mR + mL))
+    lL, lR = lam[:, mb.left], lam[:, mb.right]
+    g_h += -6 * delta / h2 * (lL - lR) - (lL * m_sum + lR * m_sum1)
     return float(c.cost[0]), g_h.sum(axis=0)
 
 
@@ -155,7 +200,7 @@ def optimise_durations(knots: Knots, y: np.ndarray, winds: tuple[float, float], 
     delta = knot_steps(y, w)
     cycle_s = motion_s + float(knots.dwell_s.sum())
     z0 = np.log(h0 / motion_s)
-    masks = direction_masks(delta)
+    model = _model(layout, delta, w, cycle_s, acc_cap)
 
     def durations(z: np.ndarray) -> np.ndarray:
         e = np.exp(z - z.max())
@@ -163,7 +208,7 @@ def optimise_durations(knots: Knots, y: np.ndarray, winds: tuple[float, float], 
 
     def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
         h = durations(z)
-        c, g = timing_cost_grad(layout, h, delta, w, cycle_s, acc_cap, masks)
+        c, g = _cost_grad(model, h)
         return c, h * (g - (g @ h) / motion_s)  # through the softmax
 
     res = minimize(fun, z0, jac=True, method='L-BFGS-B', bounds=[(zi - 4.0, zi + 4.0) for zi in z0],
