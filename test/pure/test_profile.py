@@ -137,3 +137,56 @@ def test_settings_reject_bad_values():
         splines.ProfileSettings(cycle_s=1.0, dwell_p_s=0.5)
     with pytest.raises(ValueError, match='720'):
         splines.ProfileSettings(samples=100)
+
+
+def _dense_blocks(layout):
+    """The moment equations as one block, the whole dense system: block_matrix, block_rhs and
+    block_solve then do what moment_matrix, moment_rhs and solve_moments_full do."""
+    U, L, R = layout.n_moments, layout.left, layout.right
+    at = np.arange(U)
+    return splines.MomentBlocks(n_blocks=1, size=U, at=at, left=L, right=R, diag_left=L * U + L, diag_right=R * U + R,
+                                upper=L * U + R, lower=R * U + L, padding=np.array([], dtype=int))
+
+
+@pytest.mark.parametrize('stops', [False, True], ids=['periodic', 'stops'])
+def test_stacked_stretch_blocks_solve_as_the_dense_system_to_the_bit(stops):
+    s = splines.ProfileSettings(stop_points=stops, dwell_p_s=0.3 if stops else 0.0)
+    knots, y, winds = _knots_and_y(s)
+    layout = splines.spline_layout(knots)
+    mb = splines.moment_blocks(layout)
+    assert mb.n_blocks == (knots.stop_knots.size if stops else 1)
+    delta = splines.knot_steps(y, np.array(winds))
+    rng = np.random.default_rng(3)
+    h = splines.initial_durations(y, winds, 11.0) * np.exp(rng.normal(0.0, 0.4, (20, delta.shape[1])))
+    dense = splines.solve_moments_full(layout, h, delta)
+    blocks = splines.block_solve(mb, splines.block_matrix(mb, h), splines.block_rhs(mb, h, delta))
+    assert np.array_equal(blocks[:, :, mb.at], dense)
+    assert not blocks[:, :, np.setdiff1d(np.arange(mb.n_blocks * mb.size), mb.at)].any()  # the padding
+    # The adjoint solve: any right-hand side.
+    g = rng.normal(size=(1, 2, layout.n_moments))
+    gb = np.zeros((1, 2, mb.n_blocks * mb.size))
+    gb[:, :, mb.at] = g
+    A = splines.moment_matrix(layout, h[:1])
+    lam = splines.block_solve(mb, splines.block_matrix(mb, h[:1]), gb)[:, :, mb.at]
+    assert np.array_equal(lam[0], np.linalg.solve(A[0], g[0].T).T)
+
+
+def test_paper_cell_profile_is_that_of_the_dense_row_by_row_fit(monkeypatch):
+    """The fit with the stretch blocks and the predicted branch runs gives, to the bit, the
+    profile that the dense moment system and the row-by-row continuation give."""
+    from fivebar_packing.motion import chords
+
+    from .test_chords import _loop
+
+    mech, th1, th5 = _paper_mechanism()
+    s = splines.ProfileSettings(stop_points=True)
+    fast = fit_profile(PATH, mech, th1, th5, s)
+    monkeypatch.setattr(timing, 'moment_blocks', _dense_blocks)
+    monkeypatch.setattr(chords, '_continue_branches', _loop)
+    ref = fit_profile(PATH, mech, th1, th5, s)
+    assert fast.knots.stop_knots.size == 4
+    for a, b in ((fast.timeline.h, ref.timeline.h), (fast.y, ref.y), (fast.point_t, ref.point_t),
+                 (fast.samples.theta, ref.samples.theta), (fast.samples.omega, ref.samples.omega),
+                 (fast.samples.alpha, ref.samples.alpha)):
+        assert np.array_equal(a, b)
+    assert verify(PATH, mech, fast) == verify(PATH, mech, ref)
