@@ -6,8 +6,9 @@ profile, as profile_for_mechanism fits it). The base revision is exported with `
 a scratch folder; both codes run as subprocesses of this one, alternately, each fitting and
 verifying every case `--repeats` times. Reported per case: the best and median fit time of each,
 their ratio, and whether the fitted profiles agree to the bit (else the largest difference, rad).
-Then the default run itself, end to end, from each code: its wall time, and whether result.json
-is the same apart from the wall-clock figures (mechanism and metrics.selection named apart).
+Then the default run itself, end to end, from each code, alternately `--rounds` times: its wall
+and CPU time (CPU: less hit by other work on a shared machine), and whether result.json is the
+same apart from the wall-clock figures (mechanism and metrics.selection named apart).
 
 Writes bench/results/fit_bench.json with both commit hashes.
 
@@ -21,6 +22,7 @@ import json
 import os
 import pickle
 import platform
+import resource
 import shutil
 import statistics
 import subprocess
@@ -85,15 +87,16 @@ def worker(cases_file: str, out_file: str, repeats: int) -> None:
     out = []
     for case in cases:
         path, mech = case['args'][0], case['args'][1]
-        times = []
+        times, cpu = [], []
         for _ in range(repeats + 1):  # the first one warms up
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             cp = fit_profile(*case['args'])
             metrics = verify(path, mech, cp)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         arrays = dict(h=cp.timeline.h, y=cp.y, point_t=cp.point_t, theta=cp.samples.theta,
                       omega=cp.samples.omega, alpha=cp.samples.alpha)
-        out.append(dict(times=times[1:], arrays=arrays, metrics=json.dumps(metrics, sort_keys=True)))
+        out.append(dict(times=times[1:], cpu=cpu[1:], arrays=arrays, metrics=json.dumps(metrics, sort_keys=True)))
     Path(out_file).write_bytes(pickle.dumps(out))
 
 
@@ -105,12 +108,17 @@ def run_worker(root: Path, cases_file: Path, scratch: Path, tag: str, repeats: i
     return pickle.loads(out_file.read_bytes())
 
 
-def default_run(root: Path, out: Path) -> tuple[float, dict[str, Any]]:
+def default_run(root: Path, out: Path) -> tuple[float, float, dict[str, Any]]:
+    """Wall and CPU seconds (all threads) of one default run with that code, and its result.json."""
     env = dict(os.environ, PYTHONPATH=str(root), FIVEBAR_SYNTH_WORKERS='1')
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, '-m', 'fivebar_packing.cli.synth', 'run', '--out', str(out), '--quiet',
                     '--no-plots'], cwd=root, env=env, check=True)
-    return time.perf_counter() - t0, json.loads((out / 'result.json').read_text())
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return wall, cpu, json.loads((out / 'result.json').read_text())
 
 
 def _strip_walls(doc: Any) -> Any:
@@ -160,9 +168,12 @@ def main() -> int:
             th = [t for r in runs['head'] for t in r[i]['times']]
             b, h = runs['base'][0][i], runs['head'][0][i]
             same = all(np.array_equal(b['arrays'][k], h['arrays'][k]) for k in b['arrays'])
+            cb = [t for r in runs['base'] for t in r[i]['cpu']]
+            ch = [t for r in runs['head'] for t in r[i]['cpu']]
             mb, mh = statistics.median(tb), statistics.median(th)
             rows.append(dict(case=case['name'], base_best_s=min(tb), head_best_s=min(th), base_median_s=mb,
                              head_median_s=mh, speedup_best=min(tb) / min(th), speedup_median=mb / mh,
+                             base_cpu_median_s=statistics.median(cb), head_cpu_median_s=statistics.median(ch),
                              profile_identical=same,
                              profile_max_diff_rad=0.0 if same else _max_diff(b['arrays'], h['arrays']),
                              metrics_identical=b['metrics'] == h['metrics']))
@@ -180,17 +191,28 @@ def main() -> int:
             repeats=args.repeats, rounds=args.rounds, cases=rows,
             fits_median_sum_s=dict(base=total_b, head=total_h, speedup=total_b / total_h))
         if not args.no_run:
-            wb, rb = default_run(base_root, scratch / 'run_base')
-            wh, rh = default_run(ROOT, scratch / 'run_head')
+            walls: dict[str, list[float]] = {'base': [], 'head': []}
+            cpus: dict[str, list[float]] = {'base': [], 'head': []}
+            docs: dict[str, dict[str, Any]] = {}
+            for r in range(args.rounds):  # alternately, so that a change in the machine's load hits both
+                for tag, root in (('base', base_root), ('head', ROOT)):
+                    wall, cpu, docs[tag] = default_run(root, scratch / f'run_{tag}_{r}')
+                    walls[tag].append(wall)
+                    cpus[tag].append(cpu)
+            rb, rh = docs['base'], docs['head']
+            wb, wh, cb, ch = min(walls['base']), min(walls['head']), min(cpus['base']), min(cpus['head'])
             result['default_run'] = dict(
-                base_wall_s=wb, head_wall_s=wh, speedup=wb / wh,
+                command='FIVEBAR_SYNTH_WORKERS=1 fivebar-synth run --out DIR --quiet --no-plots',
+                base_wall_s=walls['base'], head_wall_s=walls['head'], base_cpu_s=cpus['base'], head_cpu_s=cpus['head'],
+                speedup_wall_best=wb / wh, speedup_cpu_best=cb / ch,
                 base_synthesis_wall_s=rb['metrics'].get('synthesis_wall_s'),
                 head_synthesis_wall_s=rh['metrics'].get('synthesis_wall_s'),
                 mechanism_identical=rb['mechanism'] == rh['mechanism'],
                 selection_identical=rb['metrics'].get('selection') == rh['metrics'].get('selection'),
                 result_identical_but_wall_times=_strip_walls(rb) == _strip_walls(rh))
             d = result['default_run']
-            print(f'default run (FIVEBAR_SYNTH_WORKERS=1): base {wb:.2f} s, this {wh:.2f} s ({wb / wh:.2f}x); '
+            print(f'default run (FIVEBAR_SYNTH_WORKERS=1), best of {args.rounds}: wall base {wb:.2f} s, '
+                  f'this {wh:.2f} s ({wb / wh:.2f}x); CPU base {cb:.2f} s, this {ch:.2f} s ({cb / ch:.2f}x); '
                   f'mechanism same: {d["mechanism_identical"]}, selection same: {d["selection_identical"]}, '
                   f'result.json same but wall times: {d["result_identical_but_wall_times"]}')
     OUT.write_text(json.dumps(result, indent=2) + '\n')

@@ -111,26 +111,23 @@ def chord_ik(mech: Mechanism, c_stop: np.ndarray, c_far: np.ndarray, th_stop: np
     grid = np.unique(np.concatenate([np.linspace(0.0, 1.0, 401), s_req]))[::-1]  # 1 -> 0
     T = c_stop[None] + grid[:, None] * (c_far - c_stop)[None]
     th1c, ok1, _ = _two_circle_angles(mech.A, T, mech.L1, mech.L2)
-    cands = []
-    oks = []
-    for b in range(2):
-        th1 = th1c[:, b]
-        B = mech.A + mech.L1 * np.column_stack([np.cos(th1), np.sin(th1)])
-        th3 = np.arctan2(T[:, 1] - B[:, 1], T[:, 0] - B[:, 0]) + mech.beta
-        D = B + mech.L3 * np.column_stack([np.cos(th3), np.sin(th3)])
-        th5c, ok5, _ = _two_circle_angles(mech.F, D, mech.L5, mech.L4)
-        for e in range(2):
-            th5 = th5c[:, e]
-            E = mech.F + mech.L5 * np.column_stack([np.cos(th5), np.sin(th5)])
-            be, bd = E - B, D - B
-            side = np.where(be[:, 0] * bd[:, 1] - be[:, 1] * bd[:, 0] >= 0, 1, -1)
-            dist = np.hypot(be[:, 0], be[:, 1])
-            asm = (dist > abs(mech.L3 - mech.L4)) & (dist < mech.L3 + mech.L4)
-            cands.append(np.stack([th1, th5], axis=1))
-            oks.append(ok1 & ok5 & asm & ((side == mech.assembly) | (np.abs(bd[:, 0] * be[:, 1] - bd[:, 1] * be[:, 0])
-                                                                   < 1e-9 * np.maximum(dist, 1.0) * mech.L3)))
-    cand = np.stack(cands, axis=1)  # (m, 4, 2)
-    valid = np.stack(oks, axis=1)  # (m, 4)
+    # Both branches of dyad AB-BC at once (m, 2), then both of FE-ED for each (m, 2, 2): the
+    # candidates in the order (AB branch, FE branch) = 00, 01, 10, 11.
+    B = mech.A + mech.L1 * np.stack([np.cos(th1c), np.sin(th1c)], axis=-1)  # (m, 2, 2)
+    th3 = np.arctan2(T[:, None, 1] - B[..., 1], T[:, None, 0] - B[..., 0]) + mech.beta
+    D = B + mech.L3 * np.stack([np.cos(th3), np.sin(th3)], axis=-1)
+    th5c, ok5, _ = _two_circle_angles(mech.F, D.reshape(-1, 2), mech.L5, mech.L4)
+    th5c, ok5 = th5c.reshape(-1, 2, 2), ok5.reshape(-1, 2)
+    E = mech.F + mech.L5 * np.stack([np.cos(th5c), np.sin(th5c)], axis=-1)  # (m, 2, 2, 2)
+    be, bd = E - B[:, :, None], (D - B)[:, :, None]
+    cross = be[..., 0] * bd[..., 1] - be[..., 1] * bd[..., 0]
+    side = np.where(cross >= 0, 1, -1)
+    dist = np.hypot(be[..., 0], be[..., 1])
+    asm = (dist > abs(mech.L3 - mech.L4)) & (dist < mech.L3 + mech.L4)
+    flat = np.abs(bd[..., 0] * be[..., 1] - bd[..., 1] * be[..., 0]) < 1e-9 * np.maximum(dist, 1.0) * mech.L3
+    ok = ok1[:, None, None] & ok5[..., None] & asm & ((side == mech.assembly) | flat)
+    cand = np.stack([np.broadcast_to(th1c[:, :, None], th5c.shape), th5c], axis=-1).reshape(-1, 4, 2)
+    valid = ok.reshape(-1, 4)
     out = _continue_branches(cand, valid, th_far)
     if out is None:
         return np.zeros((2, s_req.size)), False
