@@ -4,8 +4,10 @@ The cases are the fits of the default `fivebar-synth run` (FIVEBAR_SYNTH_WORKERS
 from its calls to fit_profile) and the paper's mechanism (config/paper_mechanism.yaml, the cell
 profile, as profile_for_mechanism fits it). The base revision is exported with `git archive` to
 a scratch folder; both codes run as subprocesses of this one, alternately, each fitting and
-verifying every case `--repeats` times. Reported per case: the best and median fit time of each,
-their ratio, and whether the fitted profiles agree to the bit (else the largest difference, rad).
+verifying every case `--repeats` times; the base also with OPENBLAS_NUM_THREADS=1 (what the
+code changes gain besides the fit's one-BLAS-thread limit). Reported per case: the best and
+median fit (and verify) time of each, their ratio, and whether the fitted profiles agree to the
+bit (else the largest difference, rad).
 Then the default run itself, end to end, from each code, alternately `--rounds` times: its wall
 and CPU time (CPU: less hit by other work on a shared machine), and whether result.json is the
 same apart from the wall-clock figures (mechanism and metrics.selection named apart).
@@ -58,7 +60,9 @@ def capture_cases(scratch: Path) -> list[dict[str, Any]]:
     real = pipeline.fit_profile
 
     def recording(path: Any, mech: Any, theta1: Any, theta5: Any, settings: Any) -> Any:
-        cases.append(dict(name=f'default run fit {len(cases) + 1}', args=(path, mech, theta1, theta5, settings)))
+        kind = 'dwells' if settings.total_dwell_s > 0 else 'stops' if settings.stops else 'periodic'
+        cases.append(dict(name=f'default run fit {len(cases) + 1} ({kind})',
+                          args=(path, mech, theta1, theta5, settings)))
         return real(path, mech, theta1, theta5, settings)
 
     os.environ['FIVEBAR_SYNTH_WORKERS'] = '1'
@@ -100,9 +104,10 @@ def worker(cases_file: str, out_file: str, repeats: int) -> None:
     Path(out_file).write_bytes(pickle.dumps(out))
 
 
-def run_worker(root: Path, cases_file: Path, scratch: Path, tag: str, repeats: int) -> list[dict[str, Any]]:
+def run_worker(root: Path, cases_file: Path, scratch: Path, tag: str, repeats: int,
+               **env_extra: str) -> list[dict[str, Any]]:
     out_file = scratch / f'{tag}.pkl'
-    env = dict(os.environ, PYTHONPATH=str(root))
+    env = dict(os.environ, PYTHONPATH=str(root), **env_extra)
     subprocess.run([sys.executable, str(Path(__file__).resolve()), '--worker', str(cases_file), str(out_file),
                     '--repeats', str(repeats)], cwd=root, env=env, check=True)
     return pickle.loads(out_file.read_bytes())
@@ -158,9 +163,13 @@ def main() -> int:
         cases = capture_cases(scratch)
         cases_file = scratch / 'cases.pkl'
         cases_file.write_bytes(pickle.dumps(cases))
-        runs: dict[str, list[list[dict[str, Any]]]] = {'base': [], 'head': []}
+        # base_1t: the base code on one BLAS thread throughout (OPENBLAS_NUM_THREADS=1), which
+        # tells what this code's own changes gain apart from the fit's one-thread limit.
+        runs: dict[str, list[list[dict[str, Any]]]] = {'base': [], 'base_1t': [], 'head': []}
         for _ in range(args.rounds):
             runs['base'].append(run_worker(base_root, cases_file, scratch, 'base', args.repeats))
+            runs['base_1t'].append(run_worker(base_root, cases_file, scratch, 'base_1t', args.repeats,
+                                              OPENBLAS_NUM_THREADS='1'))
             runs['head'].append(run_worker(ROOT, cases_file, scratch, 'head', args.repeats))
         rows = []
         for i, case in enumerate(cases):
@@ -168,28 +177,35 @@ def main() -> int:
             th = [t for r in runs['head'] for t in r[i]['times']]
             b, h = runs['base'][0][i], runs['head'][0][i]
             same = all(np.array_equal(b['arrays'][k], h['arrays'][k]) for k in b['arrays'])
+            t1 = [t for r in runs['base_1t'] for t in r[i]['times']]
             cb = [t for r in runs['base'] for t in r[i]['cpu']]
             ch = [t for r in runs['head'] for t in r[i]['cpu']]
             mb, mh = statistics.median(tb), statistics.median(th)
             rows.append(dict(case=case['name'], base_best_s=min(tb), head_best_s=min(th), base_median_s=mb,
                              head_median_s=mh, speedup_best=min(tb) / min(th), speedup_median=mb / mh,
                              base_cpu_median_s=statistics.median(cb), head_cpu_median_s=statistics.median(ch),
+                             base_one_blas_thread_median_s=statistics.median(t1),
+                             speedup_median_over_base_one_blas_thread=statistics.median(t1) / mh,
                              profile_identical=same,
                              profile_max_diff_rad=0.0 if same else _max_diff(b['arrays'], h['arrays']),
                              metrics_identical=b['metrics'] == h['metrics']))
         total_b = sum(statistics.median([t for r in runs['base'] for t in r[i]['times']]) for i in range(len(cases)))
         total_h = sum(statistics.median([t for r in runs['head'] for t in r[i]['times']]) for i in range(len(cases)))
-        print(f'{"case":34s} {"base s":>8s} {"this s":>8s} {"ratio":>6s}  identical')
+        total_1 = sum(statistics.median([t for r in runs['base_1t'] for t in r[i]['times']]) for i in range(len(cases)))
+        print(f'{"case":34s} {"base s":>8s} {"base 1t":>8s} {"this s":>8s} {"ratio":>6s}  identical')
         for r in rows:
-            print(f'{r["case"]:34s} {r["base_median_s"]:8.3f} {r["head_median_s"]:8.3f} {r["speedup_median"]:6.2f}  '
+            print(f'{r["case"]:34s} {r["base_median_s"]:8.3f} {r["base_one_blas_thread_median_s"]:8.3f} '
+                  f'{r["head_median_s"]:8.3f} {r["speedup_median"]:6.2f}  '
                   f'{r["profile_identical"] and r["metrics_identical"]}'
                   + ('' if r['profile_identical'] else f' (max diff {r["profile_max_diff_rad"]:.3g} rad)'))
-        print(f'{"all fits (sum of medians)":34s} {total_b:8.3f} {total_h:8.3f} {total_b / total_h:6.2f}')
+        print(f'{"all fits (sum of medians)":34s} {total_b:8.3f} {total_1:8.3f} {total_h:8.3f} '
+              f'{total_b / total_h:6.2f}')
         result: dict[str, Any] = dict(
             base=dict(revision=args.base, commit=base_rev), head=dict(commit=head, uncommitted_changes=dirty),
             machine=dict(python=platform.python_version(), cpus=os.cpu_count(), node=platform.node()),
             repeats=args.repeats, rounds=args.rounds, cases=rows,
-            fits_median_sum_s=dict(base=total_b, head=total_h, speedup=total_b / total_h))
+            fits_median_sum_s=dict(base=total_b, base_one_blas_thread=total_1, head=total_h, speedup=total_b / total_h,
+                                   speedup_over_base_one_blas_thread=total_1 / total_h))
         if not args.no_run:
             walls: dict[str, list[float]] = {'base': [], 'head': []}
             cpus: dict[str, list[float]] = {'base': [], 'head': []}
