@@ -29,6 +29,7 @@
   <exec_depend>python3-can</exec_depend>
   <exec_depend>python3-rich</exec_depend>
   <exec_depend>python3-aiohttp</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- pip-only dependencies (no rosdep key in every distribution): install with
        `pip install -r requirements.txt` on a full ROS install. -->
   <exec_depend>python3-pymoo-pip</exec_depend>
