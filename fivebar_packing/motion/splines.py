@@ -273,10 +273,11 @@ def moment_blocks(layout: SplineLayout) -> MomentBlocks:
 def block_matrix(mb: MomentBlocks, h: np.ndarray) -> np.ndarray:
     """moment_matrix's blocks for step times h (B, K): (B, n_blocks, size, size), the same values."""
     A = np.zeros((h.shape[0], mb.n_blocks * mb.size * mb.size))
-    A[:, mb.diag_left] += 2 * h
-    A[:, mb.diag_right] += 2 * h
-    A[:, mb.upper] += h
-    A[:, mb.lower] += h
+    h2 = 2 * h
+    A[:, mb.diag_left] = h2  # each entry once, and none of the others: 0 + x is x
+    A[:, mb.diag_right] += h2  # where a step ends, the next one starts: the sum of both
+    A[:, mb.upper] = h
+    A[:, mb.lower] = h
     A[:, mb.padding] = 1.0
     return A.reshape(h.shape[0], mb.n_blocks, mb.size, mb.size)
 

@@ -108,19 +108,19 @@ def _cost_parts(model: _Model, h: np.ndarray) -> _CostParts:
     var_a = int_a2 / T
     vs, as_ = reference_scales(T)
     cost = (var_v / vs**2 + var_a / as_**2).sum(axis=1)
-    with np.errstate(divide='ignore', invalid='ignore'):
-        u_ext = np.clip(np.where(q != 0, -p / (2 * q), 0.0), 0.0, 1.0)
+    u_ext = np.clip(np.divide(-p, 2 * q, out=np.zeros_like(q), where=q != 0), 0.0, 1.0)
     u_ext2 = u_ext**2
     v = np.stack([b, b + p + q, b + p * u_ext + q * u_ext2], axis=-1) * model.direction[None, ..., None]
     floor = model.floor[None, ..., None] / hh[..., None]
     short = np.minimum(v - floor, 0.0) * model.mask[None]
     cost += REVERSAL_PENALTY * (short**2).sum(axis=(1, 2, 3)) / vs**2
     abs_m0, abs_m1 = np.abs(m0), np.abs(m1)
-    over = np.zeros_like(m0)
     if model.acc_cap is not None:
         # A cubic's acceleration is linear on each piece: its peaks are the knot moments.
         over = np.maximum(np.maximum(abs_m0, abs_m1) - model.acc_cap, 0.0)
         cost += REVERSAL_PENALTY * (over**2).sum(axis=(1, 2)) / as_**2
+    else:
+        over = np.zeros_like(m0)
     return _CostParts(cost=cost, A=A, m0=m0, m1=m1, m_sum=m_sum, m_diff=m_diff, abs_m0=abs_m0, abs_m1=abs_m1,
                       b=b, p=p, q=q, v2=v2, a2=a2, u_ext=u_ext, u_ext2=u_ext2, short=short, over=over)
 
