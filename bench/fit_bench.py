@@ -14,7 +14,7 @@ same apart from the wall-clock figures (mechanism and metrics.selection named ap
 
 Writes bench/results/fit_bench.json with both commit hashes.
 
-  .venv/bin/python bench/fit_bench.py [--base main] [--repeats 5] [--no-run]
+  .venv/bin/python bench/fit_bench.py [--base main] [--repeats 5] [--rounds 2] [--no-run] [--out FILE]
 """
 
 from __future__ import annotations
@@ -144,6 +144,7 @@ def main() -> int:
     ap.add_argument('--repeats', type=int, default=5, help='timed fits per case and round (default: 5)')
     ap.add_argument('--rounds', type=int, default=2, help='alternating rounds of base and this code (default: 2)')
     ap.add_argument('--no-run', action='store_true', help='skip the end-to-end default runs')
+    ap.add_argument('--out', type=Path, default=OUT, help=f'result file (default: {OUT.relative_to(ROOT)})')
     ap.add_argument('--worker', nargs=2, metavar=('CASES', 'OUT'), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -231,8 +232,8 @@ def main() -> int:
                   f'this {wh:.2f} s ({wb / wh:.2f}x); CPU base {cb:.2f} s, this {ch:.2f} s ({cb / ch:.2f}x); '
                   f'mechanism same: {d["mechanism_identical"]}, selection same: {d["selection_identical"]}, '
                   f'result.json same but wall times: {d["result_identical_but_wall_times"]}')
-    OUT.write_text(json.dumps(result, indent=2) + '\n')
-    print(f'wrote {OUT.relative_to(ROOT)}')
+    args.out.write_text(json.dumps(result, indent=2) + '\n')
+    print(f'wrote {args.out}')
     return 0
 
 
