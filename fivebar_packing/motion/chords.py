@@ -111,26 +111,23 @@ def chord_ik(mech: Mechanism, c_stop: np.ndarray, c_far: np.ndarray, th_stop: np
     grid = np.unique(np.concatenate([np.linspace(0.0, 1.0, 401), s_req]))[::-1]  # 1 -> 0
     T = c_stop[None] + grid[:, None] * (c_far - c_stop)[None]
     th1c, ok1, _ = _two_circle_angles(mech.A, T, mech.L1, mech.L2)
-    cands = []
-    oks = []
-    for b in range(2):
-        th1 = th1c[:, b]
-        B = mech.A + mech.L1 * np.column_stack([np.cos(th1), np.sin(th1)])
-        th3 = np.arctan2(T[:, 1] - B[:, 1], T[:, 0] - B[:, 0]) + mech.beta
-        D = B + mech.L3 * np.column_stack([np.cos(th3), np.sin(th3)])
-        th5c, ok5, _ = _two_circle_angles(mech.F, D, mech.L5, mech.L4)
-        for e in range(2):
-            th5 = th5c[:, e]
-            E = mech.F + mech.L5 * np.column_stack([np.cos(th5), np.sin(th5)])
-            be, bd = E - B, D - B
-            side = np.where(be[:, 0] * bd[:, 1] - be[:, 1] * bd[:, 0] >= 0, 1, -1)
-            dist = np.hypot(be[:, 0], be[:, 1])
-            asm = (dist > abs(mech.L3 - mech.L4)) & (dist < mech.L3 + mech.L4)
-            cands.append(np.stack([th1, th5], axis=1))
-            oks.append(ok1 & ok5 & asm & ((side == mech.assembly) | (np.abs(bd[:, 0] * be[:, 1] - bd[:, 1] * be[:, 0])
-                                                                   < 1e-9 * np.maximum(dist, 1.0) * mech.L3)))
-    cand = np.stack(cands, axis=1)  # (m, 4, 2)
-    valid = np.stack(oks, axis=1)  # (m, 4)
+    # Both branches of dyad AB-BC at once (m, 2), then both of FE-ED for each (m, 2, 2): the
+    # candidates in the order (AB branch, FE branch) = 00, 01, 10, 11.
+    B = mech.A + mech.L1 * np.stack([np.cos(th1c), np.sin(th1c)], axis=-1)  # (m, 2, 2)
+    th3 = np.arctan2(T[:, None, 1] - B[..., 1], T[:, None, 0] - B[..., 0]) + mech.beta
+    D = B + mech.L3 * np.stack([np.cos(th3), np.sin(th3)], axis=-1)
+    th5c, ok5, _ = _two_circle_angles(mech.F, D.reshape(-1, 2), mech.L5, mech.L4)
+    th5c, ok5 = th5c.reshape(-1, 2, 2), ok5.reshape(-1, 2)
+    E = mech.F + mech.L5 * np.stack([np.cos(th5c), np.sin(th5c)], axis=-1)  # (m, 2, 2, 2)
+    be, bd = E - B[:, :, None], (D - B)[:, :, None]
+    cross = be[..., 0] * bd[..., 1] - be[..., 1] * bd[..., 0]
+    side = np.where(cross >= 0, 1, -1)
+    dist = np.hypot(be[..., 0], be[..., 1])
+    asm = (dist > abs(mech.L3 - mech.L4)) & (dist < mech.L3 + mech.L4)
+    flat = np.abs(bd[..., 0] * be[..., 1] - bd[..., 1] * be[..., 0]) < 1e-9 * np.maximum(dist, 1.0) * mech.L3
+    ok = ok1[:, None, None] & ok5[..., None] & asm & ((side == mech.assembly) | flat)
+    cand = np.stack([np.broadcast_to(th1c[:, :, None], th5c.shape), th5c], axis=-1).reshape(-1, 4, 2)
+    valid = ok.reshape(-1, 4)
     out = _continue_branches(cand, valid, th_far)
     if out is None:
         return np.zeros((2, s_req.size)), False
@@ -145,30 +142,70 @@ def _continue_branches(cand: np.ndarray, valid: np.ndarray, start: np.ndarray) -
     each shifted by whole turns to the previous ones, from start; None where none is valid or
     the nearest jumps by more than 0.25 rad.
 
-    Sequential by nature: a loop over Python floats, which costs a tenth of the same loop on
-    numpy rows (the same IEEE operations, so the same angles to the bit).
+    Sequential by nature, but the branch seldom changes: each run of rows is predicted along the
+    branch last taken, then every row of it is checked against the rule (_step_rows) in one
+    vectorised step, which takes the rows up to the first that the prediction gets wrong; that
+    row is stepped on its own (_step_row: its predecessor is right), and a new run starts after
+    it. The checks are the rule's IEEE operations, so the angles are those of a row-by-row loop
+    to the bit.
     """
-    two_pi = 2 * np.pi
-    inf = float('inf')
-    rows = cand.tolist()
-    oks = valid.tolist()
-    p0, p1 = (float(v) for v in start)
-    out = []
-    for row, ok in zip(rows, oks, strict=True):
-        best, b0, b1 = inf, 0.0, 0.0
-        for (c0, c1), good in zip(row, ok, strict=True):
-            if not good:
-                continue
-            c0 += two_pi * round((p0 - c0) / two_pi)
-            c1 += two_pi * round((p1 - c1) / two_pi)
-            jump = max(abs(c0 - p0), abs(c1 - p1))
-            if jump < best:
-                best, b0, b1 = jump, c0, c1
-        if best > 0.25:  # none valid (inf), or a jump
+    m = cand.shape[0]
+    out = np.empty((m, 2))
+    prev = np.array(start, dtype=float)
+    i, run = 0, 64
+    while i < m:
+        k = _step_row(cand[i], valid[i], prev)
+        if k is None:
             return None
-        p0, p1 = b0, b1
-        out.append((b0, b1))
-    return np.array(out)
+        prev = out[i] = cand[i, k] + _TWO_PI * _turns(prev - cand[i, k])
+        i += 1
+        if i == m:
+            break
+        # The run predicted along branch k: whole turns from row to row as the branch wraps.
+        j = min(m, i + run)
+        r = cand[i:j, k]
+        n = _turns(prev - r[0]) + np.concatenate([np.zeros((1, 2)), np.cumsum(_turns(r[:-1] - r[1:]), axis=0)])
+        pred = r + _TWO_PI * n
+        prevs = np.concatenate([prev[None], pred[:-1]])
+        got, best = _step_rows(cand[i:j], valid[i:j], prevs)
+        right = (best <= 0.25) & (got == pred).all(axis=1)
+        f = int(np.argmin(right)) if not right.all() else right.size
+        out[i:i + f] = pred[:f]
+        i += f
+        if f:
+            prev = out[i - 1]
+        # Row i (where the prediction failed) is stepped on its own next: the branch changes
+        # there. Runs grow while predictions hold and restart short where they do not.
+        run = 2 * run if f == right.size else 16
+    return out
+
+
+_TWO_PI = 2 * np.pi
+
+
+def _turns(x: np.ndarray) -> np.ndarray:
+    """round(x / 2 pi), ties to even as Python's round, as +0.0 where Python's int would be 0."""
+    return np.round(x / _TWO_PI) + 0.0
+
+
+def _step_row(cand: np.ndarray, valid: np.ndarray, prev: np.ndarray) -> int | None:
+    """Which of one row's candidates (4, 2) is nearest prev (2,) after whole turns, or None."""
+    shifted = cand + _TWO_PI * _turns(prev - cand)
+    jump = np.where(valid, np.abs(shifted - prev).max(axis=1), np.inf)
+    k = int(np.argmin(jump))  # the first of equals
+    if np.isnan(jump[k]):
+        raise ValueError('crank angle candidate is not a number')
+    return None if jump[k] > 0.25 else k
+
+
+def _step_rows(cand: np.ndarray, valid: np.ndarray, prevs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """_step_row for many rows (n, 4, 2) at once, each from its own previous angles (n, 2): the
+    angles taken (n, 2) and their jumps (n,) (inf: none valid)."""
+    shifted = cand + _TWO_PI * _turns(prevs[:, None, :] - cand)
+    jump = np.where(valid, np.abs(shifted - prevs[:, None, :]).max(axis=2), np.inf)
+    k = np.argmin(jump, axis=1)
+    rows = np.arange(cand.shape[0])
+    return shifted[rows, k], jump[rows, k]
 
 
 SINGULAR_PROBE = np.array([1e-3, 4e-3])  # sigma values where the growth from a stop is measured
