@@ -27,7 +27,7 @@ from ..linkage.kinematics import MECH_KEYS, Mechanism, mechanism_from_dict
 from ..linkage.layout import GeometryError
 from ..linkage.path import DesiredPath, PointsError, default_points_file, load_points, path_from_geometry
 from ..motion import splines
-from ..motion.fit import cycle_profile
+from ..motion.fit import cycle_profile, one_blas_thread
 from ..motion.servo import DriveModel, drive_model
 from ..motion.timescale import packages_per_minute, throughput_report, time_optimal_thermal
 from ..motion.trajectory import CycleEvent, CycleProfile, LimitError, ServoLimits, check_profile
@@ -91,7 +91,8 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     drive = req.drive(mech)
     thermal: dict[str, Any] = {}
     if req.cycle_s is None:
-        profile, thermal = time_optimal_thermal(profile, req.limits, drive)
+        with one_blas_thread():  # toppra's small solves, a few times over where the heat binds
+            profile, thermal = time_optimal_thermal(profile, req.limits, drive)
     check_profile(profile, req.limits)
     metrics['drive'] = dict(servo=drive.servo.name, **drive.torque_check(profile.t, profile.pos, profile.vel,
                                                                           profile.acc))

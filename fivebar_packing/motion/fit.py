@@ -7,6 +7,8 @@ streamable cycle with its P/M/N events.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 
@@ -39,14 +41,23 @@ def _blas() -> ThreadpoolController:
     return ThreadpoolController()  # scans the loaded libraries: once
 
 
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """OpenBLAS on one thread meanwhile, in this process and those it forks.
+
+    The synthesis's linear algebra is small (at most a few hundred unknowns): OpenBLAS threads
+    the ~100x100 solves of the relaxation and L-BFGS-B's BLAS calls, and their start-up and
+    hand-offs cost several times the work, more so on a loaded machine or beside the synthesis's
+    own worker processes; on one thread the same kernels give the same results to the bit
+    (bench/fit_bench.py compares them)."""
+    with _blas().limit(limits=1, user_api='blas'):
+        yield
+
+
 def fit_profile(path: DesiredPath, mech: Mechanism, theta1: np.ndarray, theta5: np.ndarray,
                 settings: splines.ProfileSettings) -> CrankProfile:
     """Time allocation, relaxed fit at the secondary points and dense sampling of both cranks."""
-    # The fit's linear algebra is small (at most a few hundred unknowns). OpenBLAS threads the
-    # ~100x100 solves of the relaxation and L-BFGS-B's BLAS calls, and their start-up and
-    # hand-offs cost several times the work, more so on a loaded machine; on one thread the
-    # same kernels give the same results to the bit (bench/fit_bench.py compares them).
-    with _blas().limit(limits=1, user_api='blas'):
+    with one_blas_thread():
         return _fit_profile(path, mech, theta1, theta5, settings)
 
 

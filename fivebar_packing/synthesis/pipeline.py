@@ -17,7 +17,7 @@ from ..linkage.dynamics import SingularPoseError
 from ..linkage.kinematics import Mechanism
 from ..linkage.path import DesiredPath
 from ..motion import splines
-from ..motion.fit import CrankProfile, fit_profile, mechanism_angles
+from ..motion.fit import CrankProfile, fit_profile, mechanism_angles, one_blas_thread
 from ..motion.trajectory import LimitError
 from .problems import (
     STAGE1_VARS,
@@ -376,12 +376,15 @@ def synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: sp
         raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {selection!r}")
     if selection == 'fastest' and cycle_time is None:
         raise ValueError("selection 'fastest' needs cycle_time: the function that times a mechanism's cycle")
-    jobs = _Jobs(default_workers() if workers is None else workers)
-    try:
-        timer = _Timer.make(cycle_time, jobs) if selection == 'fastest' else None
-        return _synthesize(path, synth, profile_settings, progress, requirements, jobs, timer)
-    finally:
-        jobs.close()
+    # one BLAS thread here and in the pool forked meanwhile: its threads would only contend with
+    # the pool's processes for the same cores
+    with one_blas_thread():
+        jobs = _Jobs(default_workers() if workers is None else workers)
+        try:
+            timer = _Timer.make(cycle_time, jobs) if selection == 'fastest' else None
+            return _synthesize(path, synth, profile_settings, progress, requirements, jobs, timer)
+        finally:
+            jobs.close()
 
 
 def _synthesize(path: DesiredPath, synth: SynthesisSettings, profile_settings: splines.ProfileSettings,
