@@ -82,13 +82,14 @@ class SynthesisParams:
             selection=self.selection)
 
 
-# Nice 10: a thread at nice 0 outweighs the worker about ten to one, so the nodes' own Python
-# threads (the setpoint stream, the feedback thread) keep their CPU; the motor loop is SCHED_FIFO
-# and outside nice's reach anyway. Still needed (issue 18, bench/resynthesis_bench.py): at nice 0
-# a resynthesis beside two busy loops took 1.75 times its quiet time (at nice 10, 6.3 times), but
-# test_concurrency's cell then starved its setpoint stream for 1.5 s on this shared host.
-# FIVEBAR_SYNTH_WORKER_NICE sets another.
-WORKER_NICE = 10
+# Nice 3: the worker weighs half a nice-0 thread, so the nodes' Python threads (whose GIL a
+# motor-rate SCHED_FIFO thread may wait for) keep their share; the motor loop is SCHED_FIFO and
+# outside nice's reach anyway. bench/resynthesis_bench.py (docs/benchmarks.md): beside two busy
+# loops a resynthesis took 9 times its quiet time at nice 10, 3.2-3.8 at 3-5, 1.8 at 0; at nice
+# 0, 3 and 5, test_concurrency (resyntheses back to back beside the running cell) passed beside
+# two busy loops (at nice 0 it once starved the stream, when trajectory_node's main thread still
+# woke 150 times a second). FIVEBAR_SYNTH_WORKER_NICE sets another.
+WORKER_NICE = 3
 
 
 def worker_nice() -> int:
