@@ -211,7 +211,6 @@ class SynthesisNode(Node):
         self._busy = False
         self._proc: Any = None
         self._fraction = cell.ProgressFraction()
-        self._ctx = worker_context()
         self._queue: Any = None
         self._outcome: tuple[str, Any] | None = None
         self._done = threading.Event()
@@ -219,6 +218,8 @@ class SynthesisNode(Node):
 
         self.state = self._initial_state()
         self._publish(self.state)
+        # after the start-up profile is out: the fork server's imports must not delay the cell's start
+        self._ctx = worker_context()
 
     # -- parameters ---------------------------------------------------------------------------
     def _check_parameters(self, changes: list[Any]) -> SetParametersResult:
