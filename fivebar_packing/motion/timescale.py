@@ -338,9 +338,9 @@ def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440
 THERMAL_TOL = 0.01  # a holding timing within 1 % of the rating ends the search: the cycle to about 1 %
 THERMAL_TRIES = 6  # timings per knob, the first guess included
 # The least scale tried per knob: below a twentieth of the usable torque the linkage is not
-# held; at a quarter of the clock the cycle is four times the fastest, and slower timings
-# take ever longer to plan for a cell nobody wants.
-THERMAL_LEAST = dict(torque=0.05, clock=0.25)
+# held; at a tenth of the clock the motion takes ten times its fastest, and slower timings take
+# ever longer to plan for a cell nobody wants.
+THERMAL_LEAST = dict(torque=0.05, clock=0.1)
 
 
 def _next_scale(floor: float, fails: list[tuple[float, float]], held: tuple[float, float] | None) -> float:
