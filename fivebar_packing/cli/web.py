@@ -180,7 +180,9 @@ class RosSide:
     def close(self) -> None:
         self._stop.set()
         self.thread.join(timeout=2.0)
-        if self._fast is not None and not self.thread.is_alive():
+        if self._fast is not None and self.thread.is_alive():
+            self._fast.stop()  # its thread ends; the ROS thread, still there, owns the subscriptions
+        elif self._fast is not None:
             self._fast.destroy()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)

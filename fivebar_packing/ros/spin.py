@@ -173,14 +173,18 @@ class PolledTakers:
                     return
                 self.node.get_logger().error(f'{threading.current_thread().name}: {exc}; taking on')
 
-    def destroy(self) -> None:
-        """Stop taking (the thread ended, then what came since its last take taken), then drop
-        the subscriptions."""
+    def stop(self) -> None:
+        """End the thread (after its take under way); the subscriptions stay."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-            if rclpy.ok(context=self.node.context):
-                self.take()
+
+    def destroy(self) -> None:
+        """Stop taking (the thread ended, then what came since its last take taken), then drop
+        the subscriptions."""
+        self.stop()
+        if self._thread is not None and rclpy.ok(context=self.node.context):
+            self.take()
         if self.timer is not None:
             self.node.destroy_timer(self.timer)
         for taker in self.takers:
