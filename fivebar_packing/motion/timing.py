@@ -57,9 +57,9 @@ class _Model:
     mask: np.ndarray  # (C, K, 3)
 
 
-def _model(layout: SplineLayout, delta: np.ndarray, winds: np.ndarray, cycle_s: float, acc_cap: float | None,
-           masks: tuple[np.ndarray, np.ndarray] | None = None) -> _Model:
-    d, mask = direction_masks(delta) if masks is None else masks
+def _model(layout: SplineLayout, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
+           acc_cap: float | None) -> _Model:
+    d, mask = direction_masks(delta)
     abs_delta = np.abs(delta)
     return _Model(blocks=moment_blocks(layout), delta=delta, abs_delta=abs_delta,
                   floor=MIN_SPEED_FRACTION * abs_delta, mean_v2=(winds[None, :] / cycle_s) ** 2, cycle_s=cycle_s,
@@ -138,15 +138,13 @@ def timing_costs(knots: Knots, layout: SplineLayout, h: np.ndarray, delta: np.nd
 
 
 def timing_cost_grad(layout: SplineLayout, h: np.ndarray, delta: np.ndarray, winds: np.ndarray, cycle_s: float,
-                     acc_cap: float | None = None,
-                     masks: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, np.ndarray]:
+                     acc_cap: float | None = None) -> tuple[float, np.ndarray]:
     """timing_costs for one set of step times h (K,) and its exact gradient d cost / d h (K,).
 
     The moments depend on h through A(h) m = r(h); their part of the gradient comes from one
     adjoint solve A lambda = d cost / d m (A is symmetric), not from a solve per step.
-    masks: direction_masks(delta), which a caller that keeps delta may compute once.
     """
-    return _cost_grad(_model(layout, delta, winds, cycle_s, acc_cap, masks), h)
+    return _cost_grad(_model(layout, delta, winds, cycle_s, acc_cap), h)
 
 
 def _cost_grad(model: _Model, h: np.ndarray) -> tuple[float, np.ndarray]:

@@ -44,8 +44,7 @@ def test_threaded_takers_take_every_message_in_order_or_the_newest_without_an_ex
             wait_for(lambda: got_newest and got_newest[-1] == '49', 30.0, f'the newest taken: {got_newest}')
             assert got_newest == sorted(got_newest, key=int) and len(got_newest) < 50
             # the thread ends; what comes after it is taken by destroy, before the subscriptions go
-            takers._stop.set()
-            takers._thread.join()
+            takers.stop()
             pub.publish(String(data='tail'))
             assert pub.wait_for_all_acked(Duration(seconds=30)), 'the tail never reached the reader'
             assert got_all[-1] == '99'
