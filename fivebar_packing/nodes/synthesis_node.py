@@ -344,7 +344,8 @@ class SynthesisNode(Node):
             response.message = f'resynthesis refused: {exc}'
             return response
         self.get_logger().info('resynthesis started in a worker process')
-        self._queue = self._ctx.Queue()
+        with self._lock:  # this resynthesis's own queue: what an earlier worker still says is not read
+            self._queue = self._ctx.Queue()
         # Not daemonic: the worker runs its own pool of processes (pipeline._Jobs), which a
         # daemonic process may not; destroy_node ends it instead.
         nice = min(19, os.nice(0) + worker_nice())
@@ -373,6 +374,7 @@ class SynthesisNode(Node):
         _end_worker(proc)
         with self._lock:
             self._proc = None
+            self._queue = None
         if kind == 'cancelled':
             return self._refuse(response, f'resynthesis cancelled ({payload}), previous mechanism kept', error=False)
         try:
@@ -436,7 +438,8 @@ class SynthesisNode(Node):
         super().destroy_node()
 
     def _poll_worker(self) -> None:
-        q = self._queue
+        with self._lock:
+            q = self._queue
         if q is None:
             return
         while True:
@@ -454,11 +457,13 @@ class SynthesisNode(Node):
                     self.get_logger().info(f'resynthesis: {text}')
             else:
                 with self._lock:
+                    if q is not self._queue:  # the last word of a resynthesis that has ended (cancelled)
+                        return
                     if self._outcome is None:  # a cancel's outcome stays
                         self._outcome = item
+                    self._queue = None
                 if item[0] == 'done':
                     self.progress_pub.publish(String(data='done 1/1 fraction=1.000'))
-                self._queue = None
                 self._done.set()
                 return
 
