@@ -31,6 +31,7 @@ motor_core = Pybind11Extension(
     cxx_std=17,
     extra_compile_args=['-O2', '-Wall', '-Wextra', *sanitize],
     extra_link_args=['-pthread', *sanitize],
+    libraries=['dl'],  # dlopen: the setpoint stream finds rcl in the process (native/stream.cpp)
 )
 
 setup(

@@ -38,11 +38,14 @@ Topics (relative; /fivebar by default):
                          start. This is how the bridge restarts motion after a recovery.
 Services: trajectory/start, trajectory/stop, trajectory/resume (std_srvs/Trigger).
 
-The stream runs on its own thread with a monotonic deadline clock, not a ROS timer, so that
-executor load does not reach the setpoint timing. The thread only waits for each deadline and calls
-`step()`, which does the work of one period (advance the sequencer, publish the pre-serialised
-setpoint message and any cycle events); the clock is injectable (`clock=`, `stream_thread=False`),
-so a test drives the node's sequencing in simulated time by calling `step()` itself.
+The setpoints are published by a native thread (_motor_core.SetpointStream), each message at its
+deadline on the monotonic clock, with no GIL and no ROS timer, so that neither executor load nor
+Python reaches the setpoint timing. The node's stream thread wakes once every BATCH_S: it does
+the work of each period ahead (advance the sequencer, take its pre-serialised setpoint message
+and any cycle events) and queues them on the native stream, which holds one to two batches. So
+a start, stop or resume takes effect after what is queued (at most 2 * BATCH_S). With an
+injected clock (`clock=`, `stream_thread=False`) there is no thread: a test drives the node's
+sequencing in simulated time by calling `step()`, the same work of one period published at once.
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
+from .._motor_core import SetpointStream
 from ..cell.handshake import START_HOLD_S, BridgeHandshake
 from ..cell.scene import Scene, doc_path, make_scene
 from ..cell.sequencer import CellSequencer, CrateConfig, Phase
@@ -106,9 +110,11 @@ UNNAMED = '_NODE_NAME_UNKNOWN_'  # rmw's name for a node whose endpoint is known
 # SCHED_FIFO for the stream thread where permitted, below the CAN loop's (drives.driver.LOOP_PRIORITY):
 # it wakes at its deadline even when every core runs other work; it sleeps most of each period.
 STREAM_PRIORITY = 10
-# The stream computes this much ahead at once (numpy, serialised from a template): one message a
-# period then costs the thread a publish of ready bytes. A new plan (start, stop, a fault, the
-# crate full) or parameters recompute it from the period at hand.
+# The stream computes this much ahead at once (numpy, serialised from a template), and its thread
+# wakes once a batch to queue the next on the native stream, which publishes each message at its
+# deadline. A new plan (start, stop, a fault, the crate full) or parameters recompute it from the
+# period at hand; a command takes effect after what is queued (up to 2 * BATCH_S: 80 ms, less than
+# the 0.2 s hold of a start and the bridge's look-ahead plus starve grace).
 BATCH_S = 0.04
 
 
@@ -166,7 +172,11 @@ class TrajectoryNode(Node):
     time)."""
 
     def __init__(self, *, clock: Callable[[], float] | None = None, stream_thread: bool = True, **kwargs: Any):
+        if clock is not None and stream_thread:
+            raise ValueError('an injected clock drives the node by step() (stream_thread=False): the native '
+                             'stream publishes on the monotonic clock')
         self._mono: Callable[[], float] = clock or time.monotonic
+        self._native: SetpointStream | None = None
         super().__init__('trajectory_node', namespace='fivebar', **kwargs)
         prm.int_param(self, 'motor_rate_hz', 500, 50, 1000, 'setpoint rate, Hz', read_only=True)
         prm.float_param(self, 'lookahead_s', 0.02, 0.0, 0.5, 'look-ahead carried in each message, s')
@@ -247,7 +257,11 @@ class TrajectoryNode(Node):
         self.create_service(Trigger, 'trajectory/resume', self._resume, callback_group=group)
         self.create_timer(0.2, self._publish_state, callback_group=MutuallyExclusiveCallbackGroup())
         self._running = True
-        self._thread = threading.Thread(target=self._stream, name='setpoint-stream', daemon=True)
+        self._thread = threading.Thread(target=self._stream, name='setpoint-fill', daemon=True)
+        # The native stream publishes on these three by rcl address (docs/architecture.md): the
+        # node stops it before they are destroyed (destroy_node).
+        self._native = SetpointStream([p.handle.pointer for p in (self.traj_pub, self.event_pub, self.suction_pub)],
+                                      STREAM_PRIORITY) if stream_thread else None
         # Parameter changes only once everything they touch exists.
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._apply_parameters())
@@ -286,11 +300,11 @@ class TrajectoryNode(Node):
         return self._mono() - self._t0
 
     def _command_time(self) -> float:
-        """When a start/stop/resume takes effect: at the newest setpoint already streamed.
+        """When a start/stop/resume takes effect: at the newest setpoint already queued or streamed.
 
-        The stream thread may run a few periods behind the wall clock under load; planning a
-        stop from the wall-clock time would jump from the last streamed setpoint to a state the
-        drives never saw. Call with the lock held.
+        The stream runs up to 2 * BATCH_S ahead of the clock (or a few periods behind it under
+        load); planning a stop from the wall-clock time would jump from the last setpoint given
+        out to a state the drives never saw. Call with the lock held.
         """
         last = self.seq.last_time
         return self.now_s() if last is None else last
@@ -458,19 +472,68 @@ class TrajectoryNode(Node):
 
     # -- the stream -----------------------------------------------------------------------------
     def _stream(self) -> None:
-        """The stream thread: wait for each period's deadline on the clock, then step()."""
-        name_native_thread('setpoint-stream')
+        """The stream thread: keep the native stream (SetpointStream, which publishes each message
+        at its deadline without the GIL) between one and two BATCH_S ahead of the clock, waking
+        once a batch; if it fell far behind (the thread starved), resynchronise rather than
+        stream the past."""
+        name_native_thread('setpoint-fill')
         if not realtime_priority(STREAM_PRIORITY):
             self.get_logger().info('setpoint stream on ordinary scheduling (SCHED_FIFO needs CAP_SYS_NICE)')
+        native = self._native
+        assert native is not None
+        native.start()
         period = self._period
         self.resync()
+        reported = 0
         while self._running and rclpy.ok(context=self.context):
-            delay = self._base + (self._n + 1) * period - self.now_s()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -5 * period:
-                self.resync()  # fell far behind: resynchronise rather than burst
-            self.step()
+            ahead = self.stream_time - self.now_s()
+            if ahead < -5 * period:
+                self.resync()
+            elif ahead >= BATCH_S:
+                time.sleep(ahead - BATCH_S + period)
+                continue
+            self._fill(self.now_s() + 2 * BATCH_S)
+            failed = native.counters()['failed']
+            if failed > reported and self._running and self.context.ok():
+                self.get_logger().error(f'setpoint stream: {failed - reported} messages not published '
+                                        f'(rcl error {native.counters()["last_error"]})')
+            reported = failed
+
+    def _fill(self, until: float) -> None:
+        """The periods up to time `until` computed (as step() does, a period at a time) and handed
+        to the native stream with their deadlines, cycle events and suction states."""
+        deadlines: list[int] = []
+        rows: list[bytes] = []
+        extras: list[tuple[int, int, bytes]] = []
+
+        def submit() -> None:
+            assert self._native is not None
+            if rows:
+                self._native.submit(np.array(deadlines, dtype=np.int64),
+                                    np.frombuffer(b''.join(rows), dtype=np.uint8).reshape(len(rows), -1), extras)
+            deadlines.clear()
+            rows.clear()
+            extras.clear()
+
+        while self.stream_time < until:
+            batch, i, events = self._advance_period()
+            raw = batch.raw[i].tobytes()
+            if rows and len(raw) != len(rows[0]):
+                submit()  # a new message size (the look-ahead changed): rows of one size at a time
+            k = len(rows)
+            rows.append(raw)
+            deadlines.append(round((self._t0 + self.stream_time) * 1e9))
+            for ev in events:
+                self._carrying = ev.startswith('pick')
+                extras.append((k, 1, self._event_bytes(ev)))
+                extras.append((k, 2, self._suction_cdr[self._carrying]))
+        submit()
+
+    def _event_bytes(self, ev: str) -> bytes:
+        raw = self._event_cdr.get(ev)
+        if raw is None:
+            raw = self._event_cdr[ev] = serialize_message(String(data=ev))
+        return raw
 
     def other_commanders(self) -> list[str]:
         """The nodes other than this one with a publisher on this node's setpoint topic."""
@@ -507,11 +570,10 @@ class TrajectoryNode(Node):
         """The time (s on the clock, since the node started) of the last setpoint streamed."""
         return self._base + self._n * self._period
 
-    def step(self) -> list[str]:
-        """The work of one period: advance the sequencer to the next period's time, publish its
-        setpoint message (from the batch computed ahead while it holds: same plan, same
-        parameters) and the cycle events passed, with the suction state. Returns those events.
-        No rclpy message conversion: everything published is bytes serialised ahead."""
+    def _advance_period(self) -> tuple[_Batch, int, list[str]]:
+        """Advance the sequencer to the next period's time: the batch and row of its setpoint
+        message (the batch computed ahead while it holds: same plan, same parameters) and the
+        cycle events passed."""
         self._n += 1
         base, n, period = self._base, self._n, self._period
         t = base + n * period
@@ -522,12 +584,19 @@ class TrajectoryNode(Node):
             if i < 0 or batch is None:
                 batch, i = self._compute_batch(period, base, n), 0
         self._batch = batch
+        return batch, i, events
+
+    def step(self) -> list[str]:
+        """The work of one period, published through rclpy at once: the setpoint message and the
+        cycle events passed, with the suction state (the stepped mode, stream_thread=False; the
+        stream thread queues the same work a batch ahead on the native stream). Returns those
+        events. No rclpy message conversion: everything published is bytes serialised ahead."""
+        batch, i, events = self._advance_period()
         try:
             self.traj_pub.publish(batch.raw[i].tobytes())
             for ev in events:
                 self._carrying = ev.startswith('pick')
-                raw = self._event_cdr.get(ev)
-                self.event_pub.publish(raw if raw is not None else String(data=ev))
+                self.event_pub.publish(self._event_bytes(ev))
                 self.suction_pub.publish(self._suction_cdr[self._carrying])
         except Exception as exc:  # a context shut down under the thread (Ctrl-C): no error then
             if self._running and self.context.ok():
@@ -557,6 +626,8 @@ class TrajectoryNode(Node):
         self._running = False
         if self._thread.is_alive():
             self._thread.join(timeout=1.0)
+        if self._native is not None:
+            self._native.stop()  # before the publishers it publishes on go
         super().destroy_node()
 
 
