@@ -45,6 +45,7 @@
             <topic>/fivebar/cycle_event</topic>
             <topic>/fivebar/cycle_state</topic>
             <topic>/fivebar/joint_trajectory</topic>
+            <topic>/fivebar/joint_trajectory/decimated</topic>
             <topic>/fivebar/markers</topic>
             <topic>/fivebar/suction</topic>
             <topic>/parameter_events</topic>
@@ -148,7 +149,7 @@
             <topic>/fivebar/cycle_event</topic>
             <topic>/fivebar/cycle_state</topic>
             <topic>/fivebar/joint_states</topic>
-            <topic>/fivebar/joint_trajectory</topic>
+            <topic>/fivebar/joint_trajectory/decimated</topic>
             <topic>/fivebar/mechanism</topic>
             <topic>/fivebar/suction</topic>
             <topic>/fivebar/synthesis/progress</topic>
@@ -200,6 +201,7 @@
             <topic>/fivebar/cycle_state</topic>
             <topic>/fivebar/joint_states</topic>
             <topic>/fivebar/joint_trajectory</topic>
+            <topic>/fivebar/joint_trajectory/decimated</topic>
             <topic>/fivebar/mechanism</topic>
             <topic>/fivebar/suction</topic>
           </topics>

@@ -44,7 +44,7 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 
 from ..record.conventions import QosOffer, TopicSpec, topic_spec
-from ..record.recording import BRIDGE_STATE, SETPOINTS, TOPICS, Recording, full_name
+from ..record.recording import BRIDGE_STATE, DECIMATED, DECIMATED_HZ, SETPOINTS, TOPICS, Recording, full_name
 from ..record.ring import FaultRing
 from ..record.writer import COMPRESSION, Message, RecordingExistsError, RecordingFullError, RotatingWriter, repair
 from ..ros.names import cell_namespace
@@ -83,23 +83,28 @@ def request_qos(offers: list[QoSProfile], topic: str) -> QoSProfile:
 class Recorder(Node):
     """Subscribes raw to each topic once it has a publisher; puts what comes on `out` for the writer thread."""
 
-    def __init__(self, context: Context, ns: str, topics: list[tuple[str, str]], out: queue.SimpleQueue[Any]):
+    def __init__(self, context: Context, ns: str, topics: list[tuple[str, str]], out: queue.SimpleQueue[Any],
+                 sources: dict[str, str] | None = None):
+        """sources: topic (relative) -> the topic subscribed to for it, whose messages are the same
+        (the setpoint stream's decimated copy, recorded under the stream's name)."""
         super().__init__('fivebar_record', context=context)
         self.ns, self.out = ns, out
         # every topic taken by a thread of its own: the executor keeps only the discovery timer
         self._takers = PolledTakers(self, TAKE_HZ, thread='fivebar_record takes')
-        self.pending = {full_name(ns, t): (t, ty) for t, ty in topics}
+        src = sources or {}
+        # the topic subscribed to -> (the topic as recorded, relative; type; its full name)
+        self.pending = {full_name(ns, src.get(t, t)): (t, ty, full_name(ns, t)) for t, ty in topics}
         self.subscribed: list[str] = []
         self._bridge_state = ''
         self.create_timer(DISCOVERY_PERIOD_S, self._discover)
 
     def _discover(self) -> None:
-        for name, (rel, type_name) in list(self.pending.items()):
-            infos = self.get_publishers_info_by_topic(name)
+        for source, (rel, type_name, name) in list(self.pending.items()):
+            infos = self.get_publishers_info_by_topic(source)
             infos = [i for i in infos if i.topic_type.replace('/msg/', '/') == type_name.replace('/msg/', '/')]
             if not infos:
                 continue
-            del self.pending[name]
+            del self.pending[source]
             offers = [i.qos_profile for i in infos]
             hashes = {str(i.topic_type_hash) for i in infos if i.topic_type_hash.version >= 0}
             self.out.put(('topic', name, type_name, [qos_offer(o) for o in offers], min(hashes) if hashes else ''))
@@ -107,7 +112,7 @@ class Recorder(Node):
             # callback each (joint_states at 125 Hz, the stream at 500 Hz) kept this process's
             # executor waking hundreds of times a second. The decimated stream too: Recording keeps one per
             # slot by the messages' reception times, whenever they are taken.
-            self._takers.add(_type_of(type_name), name, self._taker(name, rel == BRIDGE_STATE),
+            self._takers.add(_type_of(type_name), source, self._taker(name, rel == BRIDGE_STATE),
                              qos=request_qos(offers, rel), newest_only=False)
             self.subscribed.append(name)
 
@@ -299,13 +304,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     topics = [(t, ty) for t, ty in TOPICS if not (t == SETPOINTS and args.setpoints == 'off')]
     decimate = {full_name(args.namespace, SETPOINTS): 1.0 / args.setpoints_hz} if args.setpoints == 'decimated' else {}
+    # Decimated at up to trajectory_node's decimated copy's rate: from that copy (the same
+    # messages), so that this process takes no motor-rate stream.
+    sources = {SETPOINTS: DECIMATED} if args.setpoints == 'decimated' and args.setpoints_hz <= DECIMATED_HZ else {}
     recording = Recording(writer, ring, 1.0, decimate, also=fox.log if fox is not None else None)
     q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     thread = WriterThread(q, recording, fox)
     this_host_only()  # as every process of the cell: DDS on this machine only unless the environment opens it
     ctx = Context()
     rclpy.init(args=['fivebar_record', *raw[i:]], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    node = Recorder(ctx, args.namespace, topics, q)
+    node = Recorder(ctx, args.namespace, topics, q, sources)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     thread.start()

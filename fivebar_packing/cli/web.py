@@ -32,6 +32,7 @@ from typing import Any
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -53,6 +54,9 @@ WATCH_LINGER_S = 5.0  # the plots' topics are followed this long after the last 
 # Keep-last 5, best effort, as the bridge takes the stream: the newest is all a view needs, and a
 # best-effort reader never makes a publisher resend. joint_states as fivebar-monitor reads them.
 SETPOINT_SAMPLES_HZ = 50.0  # the setpoint stream as the plots sample it (CellView pairs it with the feedback)
+# the decimated stream (100 Hz), best effort (a view never asks for a resend) and deep enough for
+# the two or three messages that come between two takes
+STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 class RosSide:
@@ -151,15 +155,17 @@ class RosSide:
         self.watched_until = time.monotonic() + WATCH_LINGER_S
 
     def _follow_fast_topics(self) -> None:
-        """Subscribe to the 500 Hz stream and joint_states while a page watches, not otherwise:
+        """Subscribe to the decimated stream and joint_states while a page watches, not otherwise:
         with no page open the process takes nothing faster than 10 Hz (as packing_cell)."""
         want = time.monotonic() < self.watched_until
         if want and not self._fast:
-            # the stream at the plots' sample rate, newest only: not a callback per 500 Hz message
-            # and joint_states (125 Hz) the same way, by the same thread (the plots pair each
-            # setpoint with feedback), not by the executor: 50 wait-set rebuilds a second saved
+            # the stream's decimated copy (100 Hz; the 500 Hz stream itself would cost this process
+            # a DDS receive each period), every message, and joint_states (125 Hz) newest only,
+            # both by the same thread at the plots' sample rate (the plots pair each setpoint with
+            # feedback), not by the executor: no callback a message
             self._fast = PolledTakers(self.node, SETPOINT_SAMPLES_HZ, thread='fivebar_web takes')
-            self._fast.add(JointTrajectory, f'{self.ns}/joint_trajectory', self._on_stream)
+            self._fast.add(JointTrajectory, f'{self.ns}/joint_trajectory/decimated', self._on_stream,
+                           qos=STREAM_QOS, newest_only=False)
             self._fast.add(JointState, f'{self.ns}/joint_states', lambda msg, _: self._on_joints(msg), raw=False)
         elif not want and self._fast:
             self._fast.destroy()

@@ -11,6 +11,12 @@ Topics (relative; /fivebar by default):
                          follows one stream and refuses every other. At its start the node looks
                          for another publisher on this topic first (one commander): if there is
                          one, it names it and exits with code 4 before it streams or serves anything.
+  joint_trajectory/decimated
+                    out  the same messages, byte for byte, every motor_rate_hz / decimated_rate_hz
+                         th one (100 Hz by default): for views and recorders (fivebar-web,
+                         fivebar-record), which need no motor-rate copy; each subscriber of the
+                         full stream costs its process a DDS receive and this one a delivery, 500
+                         times a second. The same QoS as joint_trajectory.
   cycle_event       out  std_msgs/String "pick:P", "place:M", "place:N" on arrival. Reliable, 10.
   suction           out  std_msgs/Bool, true from the pick at P, false from the place at M/N.
                          Transient local, depth 1 (late subscribers learn the current state).
@@ -133,6 +139,7 @@ class TrajectoryParams:
     auto_start: bool
     joint_names: tuple[str, ...]
     markers_rate_hz: int
+    decimated_rate_hz: int
     markers_frame: str
 
     @property
@@ -193,6 +200,9 @@ class TrajectoryNode(Node):
         prm.bool_param(self, 'auto_start', True, 'start cycling as soon as a crank profile arrives')
         prm.str_list_param(self, 'joint_names', list(JOINTS), 'crank AB (theta1), crank FE (theta5)')
         prm.int_param(self, 'markers_rate_hz', 20, 0, 30, '/fivebar/markers rate, Hz; 0 = no markers')
+        prm.int_param(self, 'decimated_rate_hz', 100, 0, 1000,
+                      'joint_trajectory/decimated rate, Hz (at or above motor_rate_hz: every message); 0 = none',
+                      read_only=True)
         prm.str_param(self, 'markers_frame', 'fivebar', "markers' frame_id: the paper's XOY frame, in m",
                       read_only=True)
         self._markers_timer: Any = None
@@ -230,6 +240,11 @@ class TrajectoryNode(Node):
         self._suction_cdr = {v: serialize_message(Bool(data=v)) for v in (False, True)}
 
         self.traj_pub = self.create_publisher(JointTrajectory, 'joint_trajectory', STREAM_QOS)
+        rate = self.params.decimated_rate_hz
+        # every `_every`-th period's message goes out on joint_trajectory/decimated too (0: none;
+        # at or above the motor rate, every message)
+        self._every = max(1, round(self.params.motor_rate_hz / rate)) if rate else 0
+        self.decimated_pub = self.create_publisher(JointTrajectory, 'joint_trajectory/decimated', STREAM_QOS)
         if stream_thread:
             self._claim_stream()
         self.event_pub = self.create_publisher(String, 'cycle_event', 10)
@@ -258,10 +273,10 @@ class TrajectoryNode(Node):
         self.create_timer(0.2, self._publish_state, callback_group=MutuallyExclusiveCallbackGroup())
         self._running = True
         self._thread = threading.Thread(target=self._stream, name='setpoint-fill', daemon=True)
-        # The native stream publishes on these three by rcl address (docs/architecture.md): the
+        # The native stream publishes on these four by rcl address (docs/architecture.md): the
         # node stops it before they are destroyed (destroy_node).
-        self._native = SetpointStream([p.handle.pointer for p in (self.traj_pub, self.event_pub, self.suction_pub)],
-                                      STREAM_PRIORITY) if stream_thread else None
+        pubs = (self.traj_pub, self.event_pub, self.suction_pub, self.decimated_pub)
+        self._native = SetpointStream([p.handle.pointer for p in pubs], STREAM_PRIORITY) if stream_thread else None
         # Parameter changes only once everything they touch exists.
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._apply_parameters())
@@ -282,7 +297,7 @@ class TrajectoryNode(Node):
     def _read_parameters(self) -> TrajectoryParams:
         v = prm.values(self, ['motor_rate_hz', 'lookahead_s', 'lookahead_stride', 'max_velocity', 'max_acceleration',
                             'max_jerk', 'move_max_acceleration', 'move_max_jerk', 'crate_rows', 'crate_layers',
-                            'auto_start', 'joint_names', 'markers_rate_hz', 'markers_frame'])
+                            'auto_start', 'joint_names', 'markers_rate_hz', 'decimated_rate_hz', 'markers_frame'])
         v['joint_names'] = tuple(v['joint_names'])
         return TrajectoryParams(**v)
 
@@ -492,7 +507,14 @@ class TrajectoryNode(Node):
             elif ahead >= BATCH_S:
                 time.sleep(ahead - BATCH_S + period)
                 continue
-            self._fill(self.now_s() + 2 * BATCH_S)
+            try:
+                self._fill(self.now_s() + 2 * BATCH_S)
+            except Exception as exc:  # never a silent end of the stream: the bridge would starve unexplained
+                if not (self._running and self.context.ok()):
+                    break
+                self.get_logger().error(f'setpoint stream: {exc!r}; going on from the next period',
+                                        throttle_duration_sec=1.0)
+                time.sleep(period)
             failed = native.counters()['failed']
             if failed > reported and self._running and self.context.ok():
                 self.get_logger().error(f'setpoint stream: {failed - reported} messages not published '
@@ -523,6 +545,8 @@ class TrajectoryNode(Node):
             k = len(rows)
             rows.append(raw)
             deadlines.append(round((self._t0 + self.stream_time) * 1e9))
+            if self._every and self._n % self._every == 0:
+                extras.append((k, 3, raw))
             for ev in events:
                 self._carrying = ev.startswith('pick')
                 extras.append((k, 1, self._event_bytes(ev)))
@@ -593,7 +617,10 @@ class TrajectoryNode(Node):
         events. No rclpy message conversion: everything published is bytes serialised ahead."""
         batch, i, events = self._advance_period()
         try:
-            self.traj_pub.publish(batch.raw[i].tobytes())
+            raw = batch.raw[i].tobytes()
+            self.traj_pub.publish(raw)
+            if self._every and self._n % self._every == 0:
+                self.decimated_pub.publish(raw)
             for ev in events:
                 self._carrying = ev.startswith('pick')
                 self.event_pub.publish(self._event_bytes(ev))

@@ -15,6 +15,10 @@ from .ring import FaultRing
 from .writer import Message, RotatingWriter
 
 SETPOINTS = 'joint_trajectory'
+# trajectory_node's copy of every n-th setpoint message, at its decimated_rate_hz (100 by default):
+# a decimated recording at up to that rate is taken from it, under SETPOINTS' name
+DECIMATED = 'joint_trajectory/decimated'
+DECIMATED_HZ = 100.0
 BRIDGE_STATE = 'can_bridge/state'
 # (topic relative to the cell's namespace, or absolute; type): what a cell publishes and a
 # recording keeps (docs/recording.md); the setpoint stream last

@@ -24,7 +24,7 @@ from ..linkage.kinematics import mechanism_from_dict
 
 PLOT_DT_S = 0.02  # 50 samples/s in the plots: a few per frame, smooth at the cranks' speeds
 WINDOW_S = 20.0  # plot history a page gets when it joins
-SETPOINT_DT_S = 0.01  # stream messages decoded at most this often (the rest are skipped unread)
+SETPOINT_DT_S = 0.009  # stream messages decoded at most this often (the rest skipped unread): all of the 100 Hz copy
 MAX_WAIT_S = 0.25  # a feedback sample waits this long for the setpoint at its time, then goes without
 
 

@@ -212,6 +212,11 @@ def test_recording_of_three_cycles_reads_back_and_survives_sigkill_and_a_full_di
     # the setpoint stream decimated to 50 Hz by default (500 Hz published)
     sp = np.array([t for t, _, _ in by_topic['/fivebar/joint_trajectory']]) * 1e-9
     assert 100 < len(sp) <= 50 * (sp[-1] - sp[0]) + 2, (len(sp), sp[-1] - sp[0])
+    # taken from trajectory_node's decimated copy (100 Hz), not the 500 Hz stream: every stamp on its 10 ms grid
+    stamped = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+                        for _, _, m in by_topic['/fivebar/joint_trajectory']])
+    steps = np.diff(stamped) / 10_000_000
+    assert np.allclose(steps, np.round(steps), atol=1e-4) and steps.min() >= 1, steps
     # rosbag2's conventions as read by rosbags, an independent rosbag2 reader
     ts = get_typestore(Stores.ROS2_JAZZY)
     with AnyReader([x], default_typestore=ts) as ar:

@@ -124,11 +124,15 @@ def test_off_loopback_commands_refuse_without_the_token_and_the_server_survives_
 
         _fuzz(port)
 
-        # the 500 Hz stream is followed only while a page is updated (and 5 s after), not otherwise
+        # the stream's decimated copy is followed only while a page is updated (and 5 s after), not
+        # otherwise; the 500 Hz stream itself never
         with outside_client(_env(40)['ROS_DOMAIN_ID']) as (node, ex):
+            def web_reads(topic):
+                return any(i.node_name == 'fivebar_web' for i in node.get_subscriptions_info_by_topic(topic))
+
             def web_reads_stream():
-                return any(i.node_name == 'fivebar_web'
-                           for i in node.get_subscriptions_info_by_topic('/fivebar/joint_trajectory'))
+                assert not web_reads('/fivebar/joint_trajectory'), 'the page takes the 500 Hz stream'
+                return web_reads('/fivebar/joint_trajectory/decimated')
             assert spin_for(ex, 30.0, lambda: not web_reads_stream()), 'the stream is read with no page open'
             assert _request(port, 'GET', '/api/state')[0] == 200
             assert spin_for(ex, 30.0, web_reads_stream), 'a page is open but the stream is not read'

@@ -64,6 +64,7 @@ class Sim:
         self.events = Recorder(self.node, self.node.event_pub)
         self.suction = Recorder(self.node, self.node.suction_pub)
         self.states = Recorder(self.node, self.node.state_pub)
+        self.decimated = Recorder(self.node, self.node.decimated_pub)
 
     def run(self, seconds: float, until: Any = None) -> list[str]:
         """Step for `seconds` of simulated time (or until until(events so far) holds); the
@@ -150,6 +151,25 @@ def test_no_thread_runs_and_nothing_streams_until_stepped(sim):
     assert len(s.traj.items) == 10  # one message a step
     t, _pos, vel = s.setpoints()
     assert np.allclose(np.diff(t), PERIOD) and (vel == 0).all() and s.state()['state'] == 'idle'
+
+
+def test_the_decimated_copy_is_every_nth_message_byte_for_byte(sim, raw_profile):
+    s = sim(decimated_rate_hz=25)  # every 4th period at 100 Hz
+    s.node._on_profile(raw_profile)
+    s.run(2.0)
+    whole = dict(s.traj.items)
+    assert len(s.decimated.items) == len(s.traj.items) // 4
+    for t, raw in s.decimated.items:
+        assert whole[t] == raw
+    assert np.allclose(np.diff([t for t, _ in s.decimated.items]), 4 * PERIOD)
+
+
+def test_a_decimated_rate_at_or_above_the_motor_rate_copies_every_message_and_0_none(sim, raw_profile):
+    for rate, copies in ((1000, 50), (0, 0)):
+        s = sim(decimated_rate_hz=rate)
+        s.node._on_profile(raw_profile)
+        s.run(0.5)
+        assert len(s.traj.items) == 50 and len(s.decimated.items) == copies
 
 
 def test_a_double_cycle_then_the_next_pick_with_suction_and_counters(sim, raw_profile):
