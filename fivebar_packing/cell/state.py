@@ -29,7 +29,6 @@ from ..linkage.path import DesiredPath, PointsError, default_points_file, load_p
 from ..motion import splines
 from ..motion.fit import cycle_profile, one_blas_thread
 from ..motion.servo import DriveModel, drive_model
-from ..motion.timescale import packages_per_minute, throughput_report, time_optimal_thermal
 from ..motion.trajectory import CycleEvent, CycleProfile, LimitError, ServoLimits, check_profile
 from ..synthesis.pipeline import profile_for_mechanism, synthesize
 from ..synthesis.problems import SynthesisError, SynthesisSettings
@@ -91,6 +90,8 @@ def _timed(profile: CycleProfile, req: CellRequest, mech: Mechanism, metrics: di
     drive = req.drive(mech)
     thermal: dict[str, Any] = {}
     if req.cycle_s is None:
+        from ..motion.timescale import time_optimal_thermal  # toppra (and matplotlib): only for auto
+
         with one_blas_thread():  # toppra's small solves, a few times over where the heat binds
             profile, thermal = time_optimal_thermal(profile, req.limits, drive)
     check_profile(profile, req.limits)
@@ -146,6 +147,8 @@ def throughput_doc(path: DesiredPath, mech: Mechanism, branch_ab: int, branch_fe
                    req: CellRequest | None = None) -> dict[str, Any]:
     """A mechanism's fastest cell cycle (CycleTimer): motion.timescale.throughput_report, or
     {'error': why} when no timing within the limits exists."""
+    from ..motion.timescale import throughput_report
+
     timer = CycleTimer(path, req or CellRequest(cycle_s=None))
     try:
         profile = timer.profile(mech, branch_ab, branch_fe)
@@ -159,7 +162,7 @@ def state_doc(mech: Mechanism, branch_ab: int, branch_fe: int, profile: CyclePro
     return dict(
         version=STATE_VERSION, source=source, desired_path=path_doc(path),
         mechanism=dict(asdict(mech), branch_ab=branch_ab, branch_fe=branch_fe, total_length=mech.total_length),
-        cycle_s=profile.cycle_s, packages_per_minute=packages_per_minute(profile),
+        cycle_s=profile.cycle_s, packages_per_minute=120.0 / profile.cycle_s,  # M and N: two a double cycle
         metrics={k: v for k, v in metrics.items() if k != 'point_error_mm'},
         profile=dict(t=profile.t.tolist(), pos=profile.pos.tolist(), vel=profile.vel.tolist(),
                      acc=profile.acc.tolist(), events=[asdict(e) for e in profile.events]),

@@ -45,6 +45,7 @@ from ..synthesis.compare import comparison
 from ..synthesis.pipeline import InfeasibleLayoutError, default_workers, profile_for_mechanism, synthesize, to_json
 from ..synthesis.problems import Stage1Choice, SynthesisError, SynthesisSettings, evaluate_stage1, evaluate_stage2
 from ..synthesis.selection import SELECTIONS
+from .warm import WarmProcess
 
 PROG = 'fivebar-synth'
 EXIT_REQUIREMENTS = 3  # no candidate meets the requirements (result.json says which are unmet)
@@ -341,6 +342,17 @@ def _check_out(out: Path) -> None:
         raise UsageError(f'--out {out}: {base} is not a folder')
 
 
+_plotting: list[Any] = []  # the wait for the plots under way (in the process that started them)
+
+
+def _start_plots(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> None:
+    _plotting.append(_plot_async(doc, comp, dense, out))
+
+
+def _finish_plots() -> None:
+    _plotting.pop()()
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     path = _load(args.points)
     synth = SynthesisSettings(pop_size=args.pop, n_gen=args.gens, seed=args.seed, vel_std_limit=args.vel_std_limit)
@@ -349,6 +361,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     profile = ProfileSettings(cycle_s=args.cycle_s, stop_points=True)
     out: Path = args.out
     _check_out(out)
+    # The throughput's retiming and the plots in a process forked now (before the progress bar's
+    # thread), which imports toppra and matplotlib while stage 1 keeps this one busy and works
+    # beside the paper-style profile once the synthesis is done. One worker: all of it here.
+    with WarmProcess(('fivebar_packing.motion.timescale', 'fivebar_packing.cli.plots'),
+                     fork=default_workers() >= 2) as side:
+        return _run(args, path, synth, profile, out, side)
+
+
+def _run(args: argparse.Namespace, path: DesiredPath, synth: SynthesisSettings, profile: ProfileSettings, out: Path,
+         side: WarmProcess) -> int:
     t0 = time.perf_counter()
     try:
         with _Progress(args.quiet) as progress:
@@ -372,11 +394,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     doc = to_json(res)
     comp = comparison(path, doc, synth)
     out.mkdir(parents=True, exist_ok=True)
-    plotting = None
-    if not args.no_plots:
+    if not args.no_plots:  # first: they take longest
         mech = res.mechanism
         dense = forward(mech, res.profile.samples.theta[0], res.profile.samples.theta[1]).C
-        plotting = _plot_async(doc, comp, dense, out)
+        side.submit(_start_plots, doc, comp, dense, out)
+    # What the selected mechanism gives in the cell: its fastest double cycle under the shipped
+    # cell's caps and dwells (config/packing_cell.yaml) and config/servo.yaml, the torques against
+    # the curve, and what binds where.
+    side.submit(throughput_doc, path, res.mechanism, res.branch_ab, res.branch_fe, shipped_cell_request())
+    if not args.no_plots:
+        side.submit(_finish_plots)
     # The paper's Tables 9 and 10 describe a profile that never stops; the cell's stops at P, M
     # and N for vertical grasp and release. The comparison uses the paper-style profile of the
     # same mechanism; the requirements are checked on the cell profile (metrics, requirements).
@@ -385,13 +412,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     doc['metrics']['paper_style'] = {k: paper_style[k] for k in ('rmse_mm', 'reversals', 'crank_at_paper_timing')}
     doc['comparison'] = comp
     doc['metrics']['synthesis_wall_s'] = elapsed
-    # What the selected mechanism gives in the cell: its fastest double cycle under the shipped
-    # cell's caps and dwells (config/packing_cell.yaml) and config/servo.yaml, the torques against
-    # the curve, and what binds where.
-    doc['throughput'] = throughput_doc(path, res.mechanism, res.branch_ab, res.branch_fe, shipped_cell_request())
+    if not args.no_plots:
+        side.result()  # the plots started
+    doc['throughput'] = side.result()
     _atomic_write(out / 'result.json', json.dumps(doc, indent=1))
-    if plotting is not None:
-        plotting()
+    if not args.no_plots:
+        side.result()  # the plots done
     met = doc['metrics']
     if not args.quiet:
         print(_table(comp, doc))

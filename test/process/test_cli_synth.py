@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -185,6 +186,25 @@ def test_quick_run_writes_result_json_and_plots(tmp_path):
     assert set(tp['binding_where']) == {'P->M', 'M->P', 'P->N', 'N->P'}
     # the fastest cycle leans on some limit: a cap or the peak curve somewhere, or the motor's heat
     assert max(tp['binding'].values()) > 0.1 or tp['thermal']['binds'], tp
+
+
+def test_result_json_is_the_same_serial_or_with_workers(tmp_path):
+    """With workers, the retiming and the plots run in a process forked ahead (cli/warm.py) and
+    the synthesis in a pool; with one, all in one process: the same result.json but for timings."""
+    docs = {}
+    for workers in ('1', '2'):
+        out = tmp_path / f'w{workers}'
+        proc = subprocess.run([sys.executable, '-m', 'fivebar_packing.cli.synth', 'run', '--out', str(out), '--pop',
+                               '24', '--gens', '10', '--quiet'], capture_output=True, text=True, timeout=300,
+                              env=dict(os.environ, FIVEBAR_SYNTH_WORKERS=workers))
+        doc = json.loads((out / 'result.json').read_text())
+        _rc_matches_requirements(proc.returncode, doc)
+        for png in ('pareto_fronts.png', 'crank_profiles.png', 'path.png'):
+            assert (out / png).stat().st_size > 10_000
+        assert doc['metrics'].pop('synthesis_wall_s') > 0
+        docs[workers] = doc
+    assert 'cycle_s' in docs['2']['throughput'] and 'paper_style' in docs['2']['metrics']
+    assert docs['1'] == docs['2']
 
 
 def _independent_check(doc):
