@@ -78,21 +78,38 @@ def _stretch_path(profile: CycleProfile, t0: float, t1: float) -> ta.SplineInter
     return ta.SplineInterpolator(arc[keep], wp[keep])
 
 
+TorqueParams = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def drive_torque_params(drive: DriveModel, path: Any, gridpoints: np.ndarray) -> TorqueParams:
+    """The drive torque at each grid point as a + b s'' + c in toppra's x = s'^2: a from the
+    path's curvature (qd = q_s), b from its slope, c the static torque. They depend on the path,
+    the grid and the drive's dynamics, not on any cap or torque limit."""
+    p, ps, pss = path.eval(gridpoints).T, path.evald(gridpoints).T, path.evaldd(gridpoints).T
+    zero = np.zeros_like(p)
+    c = drive.drive_torques(p, zero, zero).T
+    a = drive.drive_torques(p, zero, ps).T - c
+    b = drive.drive_torques(p, ps, pss).T - c
+    return a, b, c
+
+
 class DriveTorqueConstraint(tcon.JointTorqueConstraint):
     """toppra's joint torque constraint with the drive model's torques, vectorised over the grid
-    (toppra's own calls inv_dyn once per grid point, three times)."""
+    (toppra's own calls inv_dyn once per grid point, three times). known: a grid and the path's
+    drive_torque_params on it, used where toppra asks for that grid."""
 
-    def __init__(self, drive: DriveModel, torque_limit: float) -> None:
+    def __init__(self, drive: DriveModel, torque_limit: float,
+                 known: tuple[np.ndarray, TorqueParams] | None = None) -> None:
         super().__init__(None, np.array([[-1.0, 1.0]] * 2) * torque_limit, np.zeros(2),
                          discretization_scheme=tcon.DiscretizationType.Interpolation)
         self.drive = drive
+        self.known = known
 
     def compute_constraint_params(self, path: Any, gridpoints: np.ndarray) -> Any:
-        p, ps, pss = path.eval(gridpoints).T, path.evald(gridpoints).T, path.evaldd(gridpoints).T
-        zero = np.zeros_like(p)
-        c = self.drive.drive_torques(p, zero, zero).T
-        a = self.drive.drive_torques(p, zero, ps).T - c
-        b = self.drive.drive_torques(p, ps, pss).T - c
+        if self.known is not None and np.array_equal(self.known[0], gridpoints):
+            a, b, c = self.known[1]
+        else:
+            a, b, c = drive_torque_params(self.drive, path, gridpoints)
         F = np.vstack([np.eye(2), -np.eye(2)])
         g = np.concatenate([self.tau_lim[:, 1], -self.tau_lim[:, 0]])
         return canlinear_colloc_to_interpolate(a, b, c, F, g, None, None, gridpoints, identical=True)
@@ -211,14 +228,15 @@ class _Caps:
 
 
 def _retime_stretch(path: ta.SplineInterpolator, caps: _Caps, drive: DriveModel | None, grid: np.ndarray,
-                    sd_cap: np.ndarray | None = None) -> TimeLaw:
-    """toppra's time-optimal law on the grid within the caps (and a path-speed cap per grid point)."""
+                    sd_cap: np.ndarray | None = None, torque_params: TorqueParams | None = None) -> TimeLaw:
+    """toppra's time-optimal law on the grid within the caps (and a path-speed cap per grid point);
+    torque_params: drive_torque_params(drive, path, grid), where known."""
     vlim = np.array([[-1.0, 1.0]] * 2) * caps.velocity
     alim = np.array([[-1.0, 1.0]] * 2) * caps.acceleration
     cons: list[Any] = [tcon.JointVelocityConstraint(vlim), tcon.JointAccelerationConstraint(
         alim, discretization_scheme=tcon.DiscretizationType.Interpolation)]
     if drive is not None and caps.torque is not None:
-        cons.append(DriveTorqueConstraint(drive, caps.torque))
+        cons.append(DriveTorqueConstraint(drive, caps.torque, (grid, torque_params) if torque_params else None))
     if sd_cap is not None:
         cons.append(PathSpeedConstraint(sd_cap))
     inst = talgo.TOPPRA(cons, path, gridpoints=grid, parametrizer='ParametrizeConstAccel')
@@ -274,8 +292,28 @@ def _overshoot(path: ta.SplineInterpolator, law: TimeLaw, full: _Caps, max_jerk:
     return r, t, peaks
 
 
-def _fastest_stretch(path: ta.SplineInterpolator, full: _Caps, max_jerk: float, drive: DriveModel | None,
-                     gridpoints: int, max_rounds: int) -> Piece:
+@dataclass(frozen=True)
+class _Stretch:
+    """A stretch's path, its toppra grid and, with a drive, the drive's torque parameters on that
+    grid: none of them depends on a cap, so every round and every timing of one profile under one
+    drive's dynamics (time_optimal_thermal's) shares them."""
+
+    path: ta.SplineInterpolator
+    grid: np.ndarray
+    torque_params: TorqueParams | None
+
+
+def _stretches(profile: CycleProfile, drive: DriveModel | None, gridpoints: int) -> list[_Stretch]:
+    out = []
+    for t0, t1 in _stretch_bounds(profile):
+        path = _stretch_path(profile, t0, t1)
+        grid = np.linspace(0.0, float(path.ss_waypoints[-1]), gridpoints + 1)
+        out.append(_Stretch(path, grid, drive_torque_params(drive, path, grid) if drive is not None else None))
+    return out
+
+
+def _fastest_stretch(stretch: _Stretch, full: _Caps, max_jerk: float, drive: DriveModel | None,
+                     max_rounds: int) -> Piece:
     """The shortest timing of one stretch within every limit.
 
     The window is the shortest that meets the whole jerk. Where the smoothed motion still breaks a
@@ -284,7 +322,7 @@ def _fastest_stretch(path: ta.SplineInterpolator, full: _Caps, max_jerk: float, 
     the stretch retimed. Should that not settle in max_rounds, the next entry of JERK_SHARES, then
     the whole stretch planned further inside the limits (FALLBACK_SCALES).
     """
-    grid = np.linspace(0.0, float(path.ss_waypoints[-1]), gridpoints + 1)
+    path, grid = stretch.path, stretch.grid
     ds = grid[1] - grid[0]
     best: Piece | None = None
     peaks: dict[str, float] = {}
@@ -296,7 +334,7 @@ def _fastest_stretch(path: ta.SplineInterpolator, full: _Caps, max_jerk: float, 
         cap = (jerk_speed_cap(path, grid, max_jerk, share) if share is not None else  # else the velocity's own
                caps.velocity / np.maximum(np.abs(path.cspl(grid, 1)).max(axis=1), 1e-12))
         for _ in range(max_rounds):
-            raw = _retime_stretch(path, caps, drive, grid, cap)
+            raw = _retime_stretch(path, caps, drive, grid, cap, stretch.torque_params)
             law = _jerk_window(path, raw, max_jerk)
             r, t, peaks = _overshoot(path, law, full, max_jerk, drive)
             if r.max() <= 1.0:
@@ -326,12 +364,14 @@ def _caps(limits: ServoLimits, drive: DriveModel | None) -> _Caps:
 
 
 def time_optimal(profile: CycleProfile, limits: ServoLimits, samples: int = 1440, max_rounds: int = 8,
-                 drive: DriveModel | None = None, gridpoints: int = GRID_POINTS) -> CycleProfile:
+                 drive: DriveModel | None = None, gridpoints: int = GRID_POINTS,
+                 stretches: list[_Stretch] | None = None) -> CycleProfile:
     """The same path, retimed as fast as the limits allow (dwells kept): velocity, acceleration and
-    jerk caps, and with a drive model the torque curve with its margin. Raises LimitError."""
+    jerk caps, and with a drive model the torque curve with its margin. Raises LimitError.
+    stretches: _stretches(profile, a drive with the same dynamics, gridpoints), where known."""
     full = _caps(limits, drive)
-    pieces = [_fastest_stretch(_stretch_path(profile, t0, t1), full, limits.max_jerk, drive, gridpoints, max_rounds)
-              for t0, t1 in _stretch_bounds(profile)]
+    stretches = stretches if stretches is not None else _stretches(profile, drive, gridpoints)
+    pieces = [_fastest_stretch(st, full, limits.max_jerk, drive, max_rounds) for st in stretches]
     return _assemble(profile, pieces, samples)
 
 
@@ -407,19 +447,23 @@ def time_optimal_thermal(profile: CycleProfile, limits: ServoLimits, drive: Driv
     def rms_use(prof: CycleProfile) -> float:
         return float(max(drive.torque_check(prof.t, prof.pos, prof.vel, prof.acc)['rms_use']))
 
+    # The paths, grids and torque parameters of the stretches, once for every timing: the knobs
+    # change caps and the torque margin, never the drive's dynamics.
+    stretches = _stretches(profile, drive, GRID_POINTS)
+
     def by_torque(scale: float) -> tuple[CycleProfile, float]:
         m = drive.servo.torque_margin
         d = replace(drive, servo=replace(drive.servo, torque_margin=1.0 - scale * (1.0 - m)))
-        prof = time_optimal(profile, limits, samples=samples, drive=d)
+        prof = time_optimal(profile, limits, samples=samples, drive=d, stretches=stretches)
         return prof, rms_use(prof)
 
     def by_clock(scale: float) -> tuple[CycleProfile, float]:
         caps = ServoLimits(limits.max_velocity * scale, limits.max_acceleration * scale**2,
                            limits.max_jerk * scale**3)
-        prof = time_optimal(profile, caps, samples=samples, drive=drive)
+        prof = time_optimal(profile, caps, samples=samples, drive=drive, stretches=stretches)
         return prof, rms_use(prof)
 
-    fast = time_optimal(profile, limits, samples=samples, drive=drive)
+    fast = time_optimal(profile, limits, samples=samples, drive=drive, stretches=stretches)
     over = rms_use(fast)
     if over <= 1.0:
         return fast, {}
