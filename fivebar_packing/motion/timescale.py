@@ -165,13 +165,21 @@ class TimeLaw:
     def duration(self) -> float:
         return self.raw_duration + self.window
 
+    def _at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The grid interval of each time t (clipped to the law), the time into it and its s''."""
+        tc = np.clip(t, 0.0, self.raw_duration)
+        i = np.clip(np.searchsorted(self.knots_t, tc, side='right') - 1, 0, self.u.size - 1)
+        return i, tc - self.knots_t[i], self.u[i]
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        """s at times t: raw(t)[0] alone."""
+        i, h, u = self._at(t)
+        return self.s[i] + self.sd[i] * h + 0.5 * u * h**2
+
     def raw(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         """s, s', s'', int s at times t (any real: at rest before 0 and after the end)."""
         T = self.raw_duration
-        tc = np.clip(t, 0.0, T)
-        i = np.clip(np.searchsorted(self.knots_t, tc, side='right') - 1, 0, self.u.size - 1)
-        h = tc - self.knots_t[i]
-        u = self.u[i]
+        i, h, u = self._at(t)
         s = self.s[i] + self.sd[i] * h + 0.5 * u * h**2
         sd = self.sd[i] + u * h
         integ = self.integral[i] + self.s[i] * h + 0.5 * self.sd[i] * h**2 + u * h**3 / 6
@@ -215,7 +223,9 @@ def joint_motion(path: ta.SplineInterpolator, law: TimeLaw, t: np.ndarray) -> tu
         return q, qd, qdd, np.zeros_like(qd)
     q0, qd0, qdd0 = raw_motion(path, law, t - w)
     nodes = (t[None, :] - w * (1 - _GL_X[:, None])).ravel()
-    qn = raw_motion(path, law, nodes)[0].reshape(2, _GL_X.size, t.size)
+    # positions only at the nodes (raw_motion's first output, without its rates)
+    sn = np.clip(law.position(nodes), path.ss_waypoints[0], path.ss_waypoints[-1])
+    qn = path.cspl(sn).T.reshape(2, _GL_X.size, t.size)
     pos = (qn * _GL_W[None, :, None]).sum(axis=1)
     return pos, (q - q0) / w, (qd - qd0) / w, (qdd - qdd0) / w
 
