@@ -8,6 +8,7 @@ The state file (state_dir/state.json) holds the last good result; it is written 
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import math
@@ -135,6 +136,9 @@ class CycleTimer:
     def __post_init__(self) -> None:
         if self.req.cycle_s is not None:
             raise ValueError('the cycle is timed here: give a CellRequest with cycle_s=None')
+        # toppra now, in the process that makes the timer: a synthesis's pool forked after it
+        # inherits the import instead of paying it (0.5 s) in every worker
+        importlib.import_module('fivebar_packing.motion.timescale')
 
     def profile(self, mech: Mechanism, branch_ab: int, branch_fe: int) -> CycleProfile:
         return _cell_profile(self.path, mech, branch_ab, branch_fe, self.req)[0]
