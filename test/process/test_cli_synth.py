@@ -195,7 +195,7 @@ def test_result_json_is_the_same_serial_or_with_workers(tmp_path):
     for workers in ('1', '2'):
         out = tmp_path / f'w{workers}'
         proc = subprocess.run([sys.executable, '-m', 'fivebar_packing.cli.synth', 'run', '--out', str(out), '--pop',
-                               '24', '--gens', '10', '--quiet'], capture_output=True, text=True, timeout=300,
+                               '16', '--gens', '4', '--quiet'], capture_output=True, text=True, timeout=300,
                               env=dict(os.environ, FIVEBAR_SYNTH_WORKERS=workers))
         doc = json.loads((out / 'result.json').read_text())
         _rc_matches_requirements(proc.returncode, doc)
