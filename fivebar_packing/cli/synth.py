@@ -245,9 +245,10 @@ def _plot(which: str, doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarr
 
 
 def _plot_async(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> Any:
-    """The PNG plots, in two forked processes while this one fits the paper-style profile (the
-    plots do not need it); returns the wait for them, which raises what a plot raised. Where
-    this process runs threads (a fork could inherit a held lock) or there is one core: here."""
+    """The PNG plots, in two forked processes while this one goes on (the retiming in the warm
+    process, or the paper-style profile: the plots need neither); returns the wait for them,
+    which raises what a plot raised. Where this process runs threads (a fork could inherit a
+    held lock) or there is one core: here."""
     if threading.active_count() > 1 or default_workers() < 2 or 'fork' not in mp.get_all_start_methods():
         for which in ('fronts', 'profiles'):
             _plot(which, doc, comp, dense, out)
