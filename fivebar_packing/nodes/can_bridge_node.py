@@ -367,6 +367,8 @@ class CanBridgeNode(LifecycleNode):
         return fut
 
     def _serve_requests(self) -> None:
+        if self._requests.empty():  # the common case, without raising queue.Empty each wake
+            return
         while True:
             try:
                 fn, fut = self._requests.get_nowait()
