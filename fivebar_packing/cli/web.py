@@ -38,7 +38,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from ..ros.cdr import cdr_to_trajectory, peek_stamp
+from ..ros.cdr import cdr_first_point, peek_stamp
 from ..ros.messages import MessageError, msg_to_profile, stamp_seconds
 from ..ros.names import cell_namespace
 from ..ros.spin import PolledTakers, spin_once
@@ -98,11 +98,9 @@ class RosSide:
         if t is None or not self.view.wants_setpoint(t):
             return  # most messages: skipped unread
         try:
-            msg = cdr_to_trajectory(raw)
-            pos = msg.points[0].positions
-            names = msg.joint_names
-            if self._names and tuple(names) != self._names:
-                pos = [pos[names.index(n)] for n in self._names]
+            names, first = cdr_first_point(raw)  # points[0] only: the plots draw the setpoint now
+            pos = [first[names.index(n)] for n in self._names] if self._names and tuple(names) != self._names \
+                else list(first)
             self.view.take_setpoint(t, float(pos[0]), float(pos[1]))
         except (struct.error, ValueError, IndexError, TypeError, UnicodeDecodeError) as exc:
             self.node.get_logger().warning(f'joint_trajectory: unreadable for the page: {exc!r}', once=True)

@@ -45,6 +45,19 @@ def cdr_to_trajectory(raw: bytes) -> CdrTrajectory:
     return CdrTrajectory(stamp, frame_id, names, points)
 
 
+def cdr_first_point(raw: bytes) -> tuple[list[str], np.ndarray]:
+    """joint_names and points[0].positions of a serialized JointTrajectory, the rest left unread
+    (a view that plots the setpoint now); raises as cdr_to_trajectory does, and ValueError for a
+    message with no points."""
+    cdr = _CdrReader(raw)
+    cdr.i32(), cdr.u32()
+    cdr.string()
+    names = [cdr.string() for _ in range(cdr.count(4))]
+    if cdr.count(16) == 0:
+        raise ValueError('a trajectory with no points')
+    return names, cdr.doubles()
+
+
 def trajectory_to_cdr(msg: CdrTrajectory) -> bytes:
     """The CDR of a JointTrajectory as rclpy's serialize_message writes it, but with padding
     zeroed and without the unset bytes its buffer may carry on past the end."""

@@ -17,6 +17,7 @@ from fivebar_packing.ros.cdr import (
     JointStateCdr,
     SetpointsCdr,
     _trajectory_writer,
+    cdr_first_point,
     cdr_to_trajectory,
     peek_stamp,
     trajectory_to_cdr,
@@ -58,7 +59,8 @@ EFFORTS = [[], [], [1.0, 0.3], [2.0, 0.2], [3.0, 0.0], [7.0, 1.0]]  # no event, 
 def _trajectories(draw):
     n = draw(st.integers(0, 12))
     msg = JointTrajectory(joint_names=draw(st.sampled_from([['crank_ab', 'crank_fe'], ['crank_ab'], ['a', 'bé']])))
-    msg.header.frame_id = draw(st.text(max_size=5))
+    # ROS strings are C strings: no NUL inside (rclpy would cut the frame_id there)
+    msg.header.frame_id = draw(st.text(st.characters(blacklist_characters='\x00'), max_size=5))
     msg.header.stamp.sec = draw(st.integers(-2**31, 2**31 - 1))
     t = 0.0
     for _ in range(n):
@@ -131,6 +133,12 @@ def test_the_encoder_writes_what_rclpy_writes_and_both_read_it_back(msg, nanosec
         [[list(getattr(p, f)) for f in ('positions', 'velocities', 'accelerations', 'effort')]
          + [(p.time_from_start.sec, p.time_from_start.nanosec)] for p in msg.points]
     assert trajectory_to_cdr(back) == mine
+    if msg.points:  # the page's reader of points[0] alone
+        names, first = cdr_first_point(theirs)
+        assert names == list(msg.joint_names) and list(first) == list(msg.points[0].positions)
+    else:
+        with pytest.raises(ValueError, match='no points'):
+            cdr_first_point(theirs)
 
 
 doubles = st.floats(allow_nan=False, allow_infinity=True, width=64)
