@@ -119,8 +119,8 @@ STREAM_PRIORITY = 10
 # The stream computes this much ahead at once (numpy, serialised from a template), and its thread
 # wakes once a batch to queue the next on the native stream, which publishes each message at its
 # deadline. A new plan (start, stop, a fault, the crate full) or parameters recompute it from the
-# period at hand; a command takes effect after what is queued (up to 2 * BATCH_S: 80 ms, less than
-# the 0.2 s hold of a start and the bridge's look-ahead plus starve grace).
+# period at hand; a command takes effect after what is queued (up to 2 * BATCH_S: 80 ms, well
+# within the 0.2 s hold that a start from rest begins with).
 BATCH_S = 0.04
 
 
@@ -591,7 +591,7 @@ class TrajectoryNode(Node):
 
     @property
     def stream_time(self) -> float:
-        """The time (s on the clock, since the node started) of the last setpoint streamed."""
+        """The time (s on the clock, since the node started) of the last setpoint queued or streamed."""
         return self._base + self._n * self._period
 
     def _advance_period(self) -> tuple[_Batch, int, list[str]]:
