@@ -68,7 +68,7 @@ from ..ros import params as prm
 from ..ros.cdr import JointStateCdr
 from ..ros.diagnostics import diagnostic_status
 from ..ros.spin import PolledCallbackGroup, run_node
-from ..ros.streams import SetpointStreams
+from ..ros.streams import SetpointStreams, publisher_nodes
 from ..ros.windows import raw_to_window
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -521,8 +521,7 @@ class CanBridgeNode(LifecycleNode):
 
     def _setpoint_publishers(self) -> str:
         """Who publishes setpoints, by node; more than one is named as a warning."""
-        infos = self.get_publishers_info_by_topic(self._setpoints.topic_name)
-        names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
+        names = publisher_nodes(self, self._setpoints.topic_name)
         return ', '.join(names) if len(names) <= 1 else f'{len(names)} publishers ({", ".join(names)}): ' \
             f'{self._streams.describe()}'
 

@@ -44,14 +44,11 @@ Topics (relative; /fivebar by default):
                          start. This is how the bridge restarts motion after a recovery.
 Services: trajectory/start, trajectory/stop, trajectory/resume (std_srvs/Trigger).
 
-The setpoints are published by a native thread (_motor_core.SetpointStream), each message at its
-deadline on the monotonic clock, with no GIL and no ROS timer, so that neither executor load nor
-Python reaches the setpoint timing. The node's stream thread wakes once every BATCH_S: it does
-the work of each period ahead (advance the sequencer, take its pre-serialised setpoint message
-and any cycle events) and queues them on the native stream, which holds one to two batches. So
-a start, stop or resume takes effect after what is queued (at most 2 * BATCH_S). With an
-injected clock (`clock=`, `stream_thread=False`) there is no thread: a test drives the node's
-sequencing in simulated time by calling `step()`, the same work of one period published at once.
+A native thread (_motor_core.SetpointStream) publishes each setpoint message at its deadline,
+with no GIL and no ROS timer; the node's fill thread queues a batch of periods' work ahead every
+BATCH_S (docs/architecture.md, the setpoint stream). With an injected clock (`clock=`,
+`stream_thread=False`) there is no thread: a test calls `step()`, the same work of one period
+published at once, in simulated time.
 """
 
 from __future__ import annotations
@@ -87,11 +84,11 @@ from ..linkage.kinematics import mechanism_from_dict
 from ..motion.trajectory import JOINTS, LimitError, ServoLimits
 from ..realtime import name_native_thread, realtime_priority
 from ..ros import params as prm
-from ..ros.cdr import SetpointsCdr
 from ..ros.markers import scene_markers, scene_static_markers
 from ..ros.messages import MessageError, raw_to_profile
-from ..ros.spin import PolledTaker, StartRefusedError, run_node
-from ..ros.streams import stream_identity
+from ..ros.setpoint_batch import SetpointBatch, SetpointBatcher
+from ..ros.spin import PolledTaker, run_node
+from ..ros.streams import claim_stream, stream_identity
 
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -107,12 +104,6 @@ MARKERS_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=R
 # Feedback older than this no longer shows where the cranks are: the markers fall back to setpoints.
 FEEDBACK_FRESH_S = 0.25
 STATIC_MARKERS_PERIOD_S = 1.0
-# How long the one-commander check looks for another setpoint publisher before this node may
-# stream: longer than Fast DDS's participant announcement period (3 s), so that a first burst of
-# announcements lost on a busy host is sent again within it (1 s was seen to miss the other node
-# under load). It ends at once when one is found; the cell's first start waits longer anyway.
-CLAIM_SETTLE_S = 3.5
-UNNAMED = '_NODE_NAME_UNKNOWN_'  # rmw's name for a node whose endpoint is known before its name
 # SCHED_FIFO for the stream thread where permitted, below the CAN loop's (drives.driver.LOOP_PRIORITY):
 # it wakes at its deadline even when every core runs other work; it sleeps most of each period.
 STREAM_PRIORITY = 10
@@ -152,24 +143,6 @@ class TrajectoryParams:
         their own (the smaller of each pair)."""
         return ServoLimits(self.max_velocity, min(self.move_max_acceleration, self.max_acceleration),
                            min(self.move_max_jerk, self.max_jerk))
-
-
-@dataclass(frozen=True)
-class _Batch:
-    """Serialized setpoint messages for periods n0, n0 + 1, ... of one stream clock (base),
-    computed ahead under one plan of the sequencer and one set of parameters."""
-
-    base: float
-    n0: int
-    raw: np.ndarray  # (periods, message size) uint8 CDR
-    revision: int  # the sequencer's plan they were computed under
-    params: TrajectoryParams
-
-    def index(self, base: float, n: int, revision: int, params: TrajectoryParams) -> int:
-        """Row of the message for period n, -1 if this batch does not hold it."""
-        i = n - self.n0
-        ok = base == self.base and revision == self.revision and params is self.params and 0 <= i < len(self.raw)
-        return i if ok else -1
 
 
 class TrajectoryNode(Node):
@@ -221,22 +194,19 @@ class TrajectoryNode(Node):
         self._static_sent_at = 0.0
         self._mechanism_doc: dict[str, Any] | None = None
         self._profile_pos: np.ndarray | None = None
-        self._encoder: SetpointsCdr | None = None  # the stream thread's
         # header.frame_id of every setpoint message: this stream's identity for the CAN bridge
         self.identity = stream_identity(self.get_fully_qualified_name(), secrets.randbits(64))
         # One clock for setpoints and stamps: the monotonic deadline clock, mapped once to ROS
         # time, so header.stamp is exactly the time the setpoint was computed for.
         self._t0 = self._mono()
-        self._ros_t0_ns = self.get_clock().now().nanoseconds
+        self._batcher = SetpointBatcher(self.identity, self.get_clock().now().nanoseconds)
         # The stream's own state: period n of the stream clock is at t = base + n * period (the
         # float the batch computes for it); step() advances n by one.
         self._period = 1.0 / self.params.motor_rate_hz
         self._base, self._n = self.now_s(), 0
-        self._batch: _Batch | None = None
+        self._batch: SetpointBatch | None = None
         # cycle_event and suction messages serialised ahead: the stream thread publishes bytes
-        self._event_cdr: dict[str, bytes] = {}
-        for ev in ('pick:P', 'place:M', 'place:N'):
-            self._event_cdr[ev] = serialize_message(String(data=ev))
+        self._event_cdr = {ev: bytes(serialize_message(String(data=ev))) for ev in ('pick:P', 'place:M', 'place:N')}
         self._suction_cdr = {v: serialize_message(Bool(data=v)) for v in (False, True)}
 
         self.traj_pub = self.create_publisher(JointTrajectory, 'joint_trajectory', STREAM_QOS)
@@ -246,7 +216,7 @@ class TrajectoryNode(Node):
         self._every = max(1, round(self.params.motor_rate_hz / rate)) if rate else 0
         self.decimated_pub = self.create_publisher(JointTrajectory, 'joint_trajectory/decimated', STREAM_QOS)
         if stream_thread:
-            self._claim_stream()
+            claim_stream(self, self.traj_pub.topic_name)  # before anything that could start a motion
         self.event_pub = self.create_publisher(String, 'cycle_event', 10)
         self.suction_pub = self.create_publisher(Bool, 'suction', LATCHED)
         self.state_pub = self.create_publisher(String, 'cycle_state', 10)
@@ -333,8 +303,7 @@ class TrajectoryNode(Node):
                 start = self.params.auto_start and self.seq.phase == Phase.IDLE
             self._profile_pos = profile.pos
             for ev in profile.events:
-                if ev.name not in self._event_cdr:
-                    self._event_cdr[ev.name] = serialize_message(String(data=ev.name))
+                self._event_bytes(ev.name)  # serialised here, not on the stream's thread
             self._rebuild_scene()
             self.get_logger().info(
                 f'crank profile of {profile.cycle_s:.2f} s ({profile.t.size} points) '
@@ -515,11 +484,11 @@ class TrajectoryNode(Node):
                 self.get_logger().error(f'setpoint stream: {exc!r}; going on from the next period',
                                         throttle_duration_sec=1.0)
                 time.sleep(period)
-            failed = native.counters()['failed']
-            if failed > reported and self._running and self.context.ok():
-                self.get_logger().error(f'setpoint stream: {failed - reported} messages not published '
-                                        f'(rcl error {native.counters()["last_error"]})')
-            reported = failed
+            counts = native.counters()
+            if counts['failed'] > reported and self._running and self.context.ok():
+                self.get_logger().error(f'setpoint stream: {counts["failed"] - reported} messages not published '
+                                        f'(rcl error {counts["last_error"]})')
+            reported = counts['failed']
 
     def _fill(self, until: float) -> None:
         """The periods up to time `until` computed (as step() does, a period at a time) and handed
@@ -533,9 +502,8 @@ class TrajectoryNode(Node):
             if rows:
                 self._native.submit(np.array(deadlines, dtype=np.int64),
                                     np.frombuffer(b''.join(rows), dtype=np.uint8).reshape(len(rows), -1), extras)
-            deadlines.clear()
-            rows.clear()
-            extras.clear()
+            for queued in (deadlines, rows, extras):
+                queued.clear()
 
         while self.stream_time < until:
             batch, i, events = self._advance_period()
@@ -559,31 +527,6 @@ class TrajectoryNode(Node):
             raw = self._event_cdr[ev] = serialize_message(String(data=ev))
         return raw
 
-    def other_commanders(self) -> list[str]:
-        """The nodes other than this one with a publisher on this node's setpoint topic."""
-        me = self.get_fully_qualified_name()
-        names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
-                       for i in self.get_publishers_info_by_topic(self.traj_pub.topic_name))
-        if me in names:
-            names.remove(me)  # this node's own publisher; a second node of the same name stays in
-        return names
-
-    def _claim_stream(self) -> None:
-        """One commander: go on only if no other node publishes setpoints within CLAIM_SETTLE_S
-        (discovery's time); else StartRefusedError names it (exit code 4). Called before anything
-        that could start a motion exists (subscriptions, services, the stream)."""
-        end = time.monotonic() + CLAIM_SETTLE_S  # in the constructor: no executor runs this node yet
-        others = self.other_commanders()
-        # an endpoint is often discovered before its node's name (ROS's own discovery topic):
-        # wait for the name too, to say who it is
-        while (not others or any(UNNAMED in o for o in others)) and time.monotonic() < end:
-            time.sleep(0.1)
-            others = self.other_commanders()
-        if others:
-            raise StartRefusedError(
-                f'another setpoint publisher is on {self.traj_pub.topic_name}: {", ".join(others)}; '
-                'this node does not stream (one commander for the drives). Stop that one first.')
-
     def resync(self, t: float | None = None) -> None:
         """The next step() streams the setpoint for t (default: now on the clock) and goes on a
         period at a time from there."""
@@ -594,7 +537,7 @@ class TrajectoryNode(Node):
         """The time (s on the clock, since the node started) of the last setpoint queued or streamed."""
         return self._base + self._n * self._period
 
-    def _advance_period(self) -> tuple[_Batch, int, list[str]]:
+    def _advance_period(self) -> tuple[SetpointBatch, int, list[str]]:
         """Advance the sequencer to the next period's time: the batch and row of its setpoint
         message (the batch computed ahead while it holds: same plan, same parameters) and the
         cycle events passed."""
@@ -631,23 +574,11 @@ class TrajectoryNode(Node):
             self._running = False
         return events
 
-    def _compute_batch(self, period: float, base: float, n: int) -> _Batch:
+    def _compute_batch(self, period: float, base: float, n: int) -> SetpointBatch:
         """The messages of the BATCH_S from period n on, in one vectorised pass (lock held)."""
-        prm_ = self.params
-        # Look-ahead points every `lookahead_stride` periods: the bridge interpolates between them
-        # (cubic Hermite on position and velocity); 11 points instead of 51 keep messages small.
-        step = period * prm_.lookahead_stride
-        n_points = round(prm_.lookahead_s / step) + 1
-        k = max(1, round(BATCH_S / period))
-        ts = base + period * np.arange(n, n + k)
-        pos, vel, acc = self.seq.setpoints((ts[:, None] + step * np.arange(n_points)).ravel())
-        key = (n_points, step, prm_.joint_names, 2, self.identity)
-        if self._encoder is None or self._encoder.key != key:
-            self._encoder = SetpointsCdr(n_points, step, prm_.joint_names, frame_id=self.identity)
-        stamps = self._ros_t0_ns + np.round(ts * 1e9).astype(np.int64)
-        shape = (k, n_points, 2)
-        raw = self._encoder.encode(stamps, pos.reshape(shape), vel.reshape(shape), acc.reshape(shape))
-        return _Batch(base, n, raw, self.seq.revision, prm_)
+        p = self.params
+        return self._batcher.batch(self.seq.setpoints, period, base, n, max(1, round(BATCH_S / period)), p.lookahead_s,
+                                   p.lookahead_stride, p.joint_names, self.seq.revision, p)
 
     def destroy_node(self) -> None:
         self._running = False

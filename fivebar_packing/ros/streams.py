@@ -11,9 +11,49 @@ series apart that restart together; an identity in the message can. The core fol
 from __future__ import annotations
 
 import hashlib
+import time
 from collections import OrderedDict
 
+from rclpy.node import Node
+
 from .cdr import peek_frame_id
+from .spin import StartRefusedError
+
+# How long the one-commander check looks for another setpoint publisher before a node may
+# stream: longer than Fast DDS's participant announcement period (3 s), so that a first burst of
+# announcements lost on a busy host is sent again within it (1 s was seen to miss the other node
+# under load). It ends at once when one is found; the cell's first start waits longer anyway.
+CLAIM_SETTLE_S = 3.5
+UNNAMED = '_NODE_NAME_UNKNOWN_'  # rmw's name for a node whose endpoint is known before its name
+
+
+def publisher_nodes(node: Node, topic: str) -> list[str]:
+    """The full names of the nodes with a publisher on topic, as the graph knows them, sorted."""
+    return sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in node.get_publishers_info_by_topic(topic))
+
+
+def claim_stream(node: Node, topic: str) -> None:
+    """One commander: return only if no node but `node` publishes on topic within CLAIM_SETTLE_S
+    (discovery's time); else StartRefusedError names the other (exit code 4). Called before
+    anything that could start a motion exists (subscriptions, services, the stream)."""
+    me = node.get_fully_qualified_name()
+
+    def others() -> list[str]:
+        names = publisher_nodes(node, topic)
+        if me in names:
+            names.remove(me)  # this node's own publisher; a second node of the same name stays in
+        return names
+    end = time.monotonic() + CLAIM_SETTLE_S  # in the constructor: no executor runs the node yet
+    found = others()
+    # an endpoint is often discovered before its node's name (ROS's own discovery topic): wait
+    # for the name too, to say who it is
+    while (not found or any(UNNAMED in o for o in found)) and time.monotonic() < end:
+        time.sleep(0.1)
+        found = others()
+    if found:
+        raise StartRefusedError(
+            f'another setpoint publisher is on {topic}: {", ".join(found)}; '
+            'this node does not stream (one commander for the drives). Stop that one first.')
 
 
 def stream_identity(node_name: str, session: int) -> str:
