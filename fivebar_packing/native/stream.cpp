@@ -1,6 +1,5 @@
 #include "stream.hpp"
 
-#include <dlfcn.h>
 #include <pthread.h>
 
 #include <chrono>
@@ -8,6 +7,7 @@
 #include <stdexcept>
 
 #include "loop.hpp"
+#include "rcl_abi.hpp"
 
 namespace fivebar {
 
@@ -77,38 +77,17 @@ void StreamQueue::clear() {
   last_deadline_ = 0;
 }
 
-namespace {
-
-// rcutils_uint8_array_t (rcl_serialized_message_t), as rcutils/types/uint8_array.h lays it out;
-// rcl reads buffer and buffer_length only, and never frees it.
-struct RcutilsAllocator {
-  void* (*allocate)(size_t, void*);
-  void (*deallocate)(void*, void*);
-  void* (*reallocate)(void*, size_t, void*);
-  void* (*zero_allocate)(size_t, size_t, void*);
-  void* state;
-};
-struct SerializedMessage {
-  uint8_t* buffer;
-  size_t buffer_length;
-  size_t buffer_capacity;
-  RcutilsAllocator allocator;
-};
-
-void* loaded(const char* soname) { return dlopen(soname, RTLD_NOW | RTLD_NOLOAD); }
-
-}  // namespace
 
 SetpointStream::SetpointStream(std::vector<uintptr_t> publishers, int priority)
     : publishers_(std::move(publishers)), priority_(priority) {
   if (publishers_.empty()) throw std::invalid_argument("no publishers");
   for (uintptr_t p : publishers_)
     if (p == 0) throw std::invalid_argument("a publisher at address 0");
-  void* rcl = loaded("librcl.so");
+  void* rcl = loaded_library("librcl.so");
   if (rcl == nullptr) throw std::runtime_error("librcl.so is not loaded in this process (import rclpy first)");
   publish_ = reinterpret_cast<RclPublishFn>(dlsym(rcl, "rcl_publish_serialized_message"));
   if (publish_ == nullptr) throw std::runtime_error("librcl.so has no rcl_publish_serialized_message");
-  if (void* rcutils = loaded("librcutils.so"))
+  if (void* rcutils = loaded_library("librcutils.so"))
     reset_error_ = reinterpret_cast<void (*)()>(dlsym(rcutils, "rcutils_reset_error"));
 }
 

@@ -57,9 +57,6 @@ class StreamQueue {
   int64_t last_deadline_ = 0;
 };
 
-// rcl's publish of a serialised message, found in the process's own librcl (rclpy loaded it).
-using RclPublishFn = int (*)(const void* publisher, const void* serialized, void* allocation);
-
 struct StreamCounters {
   uint64_t published = 0;  // rows
   uint64_t skipped = 0;    // rows past their deadline at a late wake, not sent
@@ -89,7 +86,7 @@ class SetpointStream {
   void run();
   std::vector<uintptr_t> publishers_;
   int priority_;
-  RclPublishFn publish_ = nullptr;
+  int (*publish_)(const void*, const void*, void*) = nullptr;
   void (*reset_error_)() = nullptr;
   mutable std::mutex mu_;
   std::condition_variable cv_;

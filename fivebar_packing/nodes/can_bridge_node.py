@@ -4,11 +4,13 @@ Topics and services (relative; /fivebar by default):
   joint_trajectory      in   trajectory_msgs/JointTrajectory from trajectory_node. Best effort,
                              keep last 5: the newest setpoint is all that matters, and a
                              best-effort subscriber never asks the publisher to resend old ones.
-                             No executor callback per message: the feedback thread takes the
-                             newest one as often as the look-ahead needs (a quarter of it, at
-                             most every 8 ms), and follows one publisher only.
+                             No executor callback per message: the native feedback path
+                             (native/feedback.hpp) takes the newest one as often as the
+                             look-ahead needs (a quarter of it, at most every 8 ms), and
+                             follows one publisher only.
   joint_states          out  sensor_msgs/JointState from the TPDOs (rad, rad/s) at
-                             joint_states_rate_hz. Reliable, keep last 10.
+                             joint_states_rate_hz, published by the
+                             native feedback path. Reliable, keep last 10.
   can_bridge/state      out  std_msgs/String JSON {state, reason, position}. Transient local,
                              depth 1. trajectory_node listens: on "fault" it holds; on "ready"
                              (drives enabled at `position`) it restarts from there through its
@@ -29,16 +31,17 @@ the launch file set it false and drive the transitions. recover from unconfigure
 bring-up) configures and activates again.
 
 The cyclic CAN loop is the native motor core (drives/bridge.py, fivebar_packing/native/) on a
-thread of its own in this process that never takes the GIL; this node feeds it setpoint windows
-and reports what it sees. Should this process die, the drives stop on their own: they consume
-the core's heartbeat (0x1016) and quick-stop when it ends (0x6007).
+thread of its own in this process that never takes the GIL; so is the feedback path that feeds
+it the setpoint windows and publishes joint_states (native/feedback.hpp). This node's Python owns
+the bridge (bring-up, recover, limits), reports its state and names the refusals. Should this
+process die, the drives stop on their own: they consume the core's heartbeat (0x1016) and
+quick-stop when it ends (0x6007).
 """
 
 from __future__ import annotations
 
 import json
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -58,7 +61,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from .._motor_core import Snapshot
+from .._motor_core import Core, FeedbackPath
 from ..config import shipped_config
 from ..drives.bridge import BridgeConfig, BridgeState, BringUpError, CanBridge, sim_spec
 from ..drives.setpoints import JointCalibration, JointLimits, SetpointError
@@ -68,13 +71,17 @@ from ..ros import params as prm
 from ..ros.cdr import JointStateCdr
 from ..ros.diagnostics import diagnostic_status
 from ..ros.spin import PolledCallbackGroup, run_node
-from ..ros.streams import SetpointStreams, publisher_nodes
+from ..ros.streams import describe_identity, describe_streams, publisher_nodes
 from ..ros.windows import raw_to_window
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 SHIPPED_EDS = 'hybrid_servo.eds'
-FEEDBACK_PRIORITY = 15  # SCHED_FIFO of the feedback thread where permitted, below the core's loop
+FEEDBACK_PRIORITY = 15  # SCHED_FIFO of the native feedback thread where permitted, below the core's loop
+# The owner's SCHED_FIFO where permitted: its bring-up and recover (SDO steps with timeouts, and
+# canopen's notifier, which inherits it) progress on a loaded host.
+OWNER_PRIORITY = 15
+OWNER_POLL_S = 0.02  # the owner thread's state poll between requests: a state change is reported within it
 AXES = ('crank_ab', 'crank_fe')  # parameter prefixes of the two drives
 # A recover waits for a bring-up in progress and then its own (bring-up timeouts: 2 s boot-up and
 # 0.5 s per SDO step and state, for each drive).
@@ -140,30 +147,28 @@ class CanBridgeNode(LifecycleNode):
         self.joint_pub = self.create_publisher(JointState, 'joint_states', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._fault = ''
-        self.refused = 0  # refused here (message checks, second publishers); the core counts its own
         self.last_refusal = ''
         self.simulate = bool(self.get_parameter('simulate').value)
         sim = sim_spec(self.get_parameter('sim_lag_s').value,
                        self.get_parameter('sim_load_file').value) if self.simulate else None
-        self._feedback_period = 1.0 / self.get_parameter('joint_states_rate_hz').value
-        self._last_feedback_time = 0.0
-        # joint_states serialised from a template (joint_names is fixed once the node runs: the
-        # live parameter changes take only limits and timeouts)
-        self._joint_cdr = JointStateCdr(self.cfg.names)
-        self.stream_count = 0  # setpoint messages taken (diagnostics: the stream rate)
         self._stream_mark = (time.monotonic(), 0)
-        self._take_interval = 0.008
-        self.wakes = 0  # the feedback thread's loop turns: a few hundred a second, whatever the state
-        self._streams = SetpointStreams()
-        # One owner: the feedback thread brings the bridge up and is the only thread that changes
+        self._owner_wakes = 0
+        # One owner: the owner thread brings the bridge up and is the only thread that changes
         # it (recover, which may replace its core; fault injection; new limits). Service and
         # parameter callbacks hand it requests through this queue (docs/architecture.md).
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = queue.SimpleQueue()
         self.bridge = CanBridge(self.cfg, sim, on_state=self._on_bridge_state)
-        # The feedback thread polls the core, publishes joint_states and takes the setpoints; the
-        # executor never runs a callback per setpoint message (PolledCallbackGroup).
+        # The native feedback path takes the setpoints and publishes joint_states, serialised from
+        # a template (joint_names is fixed once the node runs: live changes take only limits and
+        # timeouts); the executor never runs a callback per setpoint message (PolledCallbackGroup).
         self._setpoints = self.create_subscription(JointTrajectory, 'joint_trajectory', lambda _: None, SETPOINT_QOS,
                                                    callback_group=PolledCallbackGroup(), raw=True)
+        joint_cdr = JointStateCdr(self.cfg.names)
+        self._feedback = FeedbackPath(self._setpoints.handle.pointer, self.joint_pub.handle.pointer,
+                                      list(self.cfg.names), joint_cdr.template, joint_cdr.pos_at, joint_cdr.vel_at,
+                                      1.0 / self.get_parameter('joint_states_rate_hz').value, FEEDBACK_PRIORITY)
+        self._fed: Core | None = None  # the core the feedback path feeds: kept alive until the next attach
+        self._attach()
         # recover may make lifecycle transitions: in the group of the lifecycle services (the
         # default one), never beside a change_state; it waits for the core, not beside the reports.
         services = self.default_callback_group
@@ -174,11 +179,44 @@ class CanBridgeNode(LifecycleNode):
         reports = MutuallyExclusiveCallbackGroup()
         self.create_timer(1.0, self._publish_diagnostics, callback_group=reports)
         self._running = True
-        self._active = False  # lifecycle active: setpoints go to the core
+        self._is_active = False
         self._configured = False  # lifecycle inactive or active
         self._autostart = bool(self.get_parameter('autostart').value)
-        self._thread = threading.Thread(target=self._run, name='can_bridge_feedback', daemon=True)
+        self._thread = threading.Thread(target=self._run, name='can_bridge_owner', daemon=True)
+        self._feedback.start()
         self._thread.start()
+
+    @property
+    def _active(self) -> bool:
+        """Lifecycle active: the feedback path hands setpoints to the core."""
+        return self._is_active
+
+    @_active.setter
+    def _active(self, active: bool) -> None:
+        self._is_active = active
+        self._feedback.set_active(active)
+
+    def _attach(self) -> None:
+        """Feed the bridge's core, should a recover from closed have replaced it."""
+        core = self.bridge.core
+        if core is not self._fed:
+            self._feedback.attach(core)  # returns once the feedback thread no longer uses the old one
+            self._fed = core
+
+    @property
+    def stream_count(self) -> int:
+        """Setpoint messages taken (diagnostics: the stream rate)."""
+        return self._feedback.counters()['taken']
+
+    @property
+    def refused(self) -> int:
+        """Setpoint messages refused here, unreadable (the core counts what it refuses itself)."""
+        return self._feedback.counters()['unreadable']
+
+    @property
+    def wakes(self) -> int:
+        """Loop turns of the owner and the feedback thread: a few hundred a second, whatever the state."""
+        return self._owner_wakes + self._feedback.counters()['wakes']
 
     # -- lifecycle: each transition runs on the owner thread --------------------------------------
     def _on_owner(self, fn: Callable[[], Any]) -> Any:
@@ -313,8 +351,6 @@ class CanBridgeNode(LifecycleNode):
             if state == BridgeState.READY:
                 self._fault = ''
             self.get_logger().info(f'{state}: {reason}')
-        if state != BridgeState.FOLLOWING:
-            self._streams.follow(0)
         doc = {'state': state.value, 'reason': reason, 'position': self.bridge.positions(),
                'joint_names': list(self.cfg.names)}
         try:
@@ -322,10 +358,10 @@ class CanBridgeNode(LifecycleNode):
         except Exception:  # the context went down (Ctrl-C)
             pass
 
-    # -- the feedback thread -----------------------------------------------------------------------
+    # -- the owner thread ----------------------------------------------------------------------
     def _run(self) -> None:
-        name_native_thread('bridge-feedback')
-        realtime_priority(FEEDBACK_PRIORITY)
+        name_native_thread('bridge-owner')
+        realtime_priority(OWNER_PRIORITY)
         if self._autostart:
             try:
                 if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
@@ -333,29 +369,18 @@ class CanBridgeNode(LifecycleNode):
             except Exception as exc:
                 # The context went down during the bring-up (Ctrl-C: rcl cannot publish the
                 # transition event; destroy_node closes the bridge as usual), or a transition from
-                # outside came first (recover, change_state): the feedback thread goes on.
+                # outside came first (recover, change_state): the owner thread goes on.
                 if self.context.ok():
                     self.get_logger().warning(f'autostart: {exc}')
-        next_feedback = next_take = time.monotonic()
         while self._running:
-            self.wakes += 1
-            self._serve_requests()
-            now = time.monotonic()
-            # what falls due within half a take interval is done in this wake too: one wake
-            # for both where their periods nearly meet (each wake costs the GIL and a snapshot)
-            soon = now + 0.5 * self._take_interval
-            if soon >= next_take:
-                # inactive (unconfigured, a failed bring-up, deactivated): nothing to take, but
-                # the take time moves on all the same; left in the past, it made this loop spin
-                if self._active:
-                    self._take_setpoints()
-                next_take = now + self._take_interval
-            if soon >= next_feedback:
-                self._publish_joint_states(self.bridge.poll())
-                next_feedback += self._feedback_period
-                if next_feedback < now:
-                    next_feedback = now + self._feedback_period
-            time.sleep(max(0.0, min(next_take, next_feedback) - time.monotonic()))
+            self._owner_wakes += 1
+            try:
+                self._serve(self._requests.get(timeout=OWNER_POLL_S))
+            except queue.Empty:
+                pass
+            self._attach()
+            self.bridge.poll()  # reports a state change (can_bridge/state)
+            self._name_refusals()
 
     def _to_owner(self, fn: Callable[[], Any]) -> Future[Any]:
         """Run fn on the feedback thread (the bridge's owner), after its current step."""
@@ -366,53 +391,38 @@ class CanBridgeNode(LifecycleNode):
         self._requests.put((fn, fut))
         return fut
 
-    def _serve_requests(self) -> None:
-        if self._requests.empty():  # the common case, without raising queue.Empty each wake
-            return
-        while True:
-            try:
-                fn, fut = self._requests.get_nowait()
-            except queue.Empty:
-                return
-            if not fut.set_running_or_notify_cancel():
-                continue  # the caller gave up waiting
-            try:
-                fut.set_result(fn())
-            except BaseException as exc:  # handed to the caller, which answers with it
-                fut.set_exception(exc)
+    def _serve(self, request: tuple[Callable[[], Any], Future[Any]]) -> None:
+        fn, fut = request
+        if not fut.set_running_or_notify_cancel():
+            return  # the caller gave up waiting
+        try:
+            fut.set_result(fn())
+        except BaseException as exc:  # handed to the caller, which answers with it
+            fut.set_exception(exc)
+        finally:
+            self._attach()  # a recover from closed replaced the core: fed from now on
 
-    def _take_setpoints(self) -> None:
-        """Every setpoint message waiting; per stream the newest, the followed one's first, goes
-        to the core, which refuses any other stream's while it follows one."""
-        newest: dict[int, bytes] = {}
-        last = 0
-        while (taken := self._setpoints.handle.take_message(JointTrajectory, True)) is not None:
-            raw = taken[0]
-            self.stream_count += 1
-            last = self._streams.identify(raw)
-            newest[last] = raw
-        if not newest:
+    def _name_refusals(self) -> None:
+        """Name what the feedback path refused since the last look: an unreadable message by what
+        is wrong with it, a window of another stream by that stream."""
+        refusals = self._feedback.pop_refusals()
+        if not refusals:
             return
-        for stream, raw in self._streams.to_submit(newest, last):
-            try:
-                window = raw_to_window(raw, self.cfg.names, self.cfg.limits)
-            except SetpointError as exc:
-                self._refuse(f'{exc} (from {self._streams.name(stream)})')
-                continue
-            if stream == self._streams.followed or not self._streams.followed:
-                self._take_interval = min(0.008, max(self.cfg.period, (window.end - window.stamp) / 4))
-            why = self.bridge.submit(window, self.stream_count, stream)
-            if why:
-                if self._streams.followed and stream != self._streams.followed:
-                    self._streams.refuse(stream)
-                    why = f'{self._streams.name(stream)}: {why}'
-                self._refuse(why, counted=True)
-            if self.bridge.state == BridgeState.FOLLOWING:
-                self._streams.follow(self.bridge.poll().following_stream)
+        names = {number: describe_identity(frame_id) for number, frame_id, _ in self._feedback.streams()}
+        for stream, why, other_stream, raw in refusals:
+            name = names.get(stream, f'stream {stream:016x}')
+            if raw is not None:
+                try:
+                    raw_to_window(raw, self.cfg.names, self.cfg.limits)
+                    why = 'not a window of the two joints'
+                except SetpointError as exc:
+                    why = str(exc)
+                why = f'{why} (from {name})'
+            elif other_stream:
+                why = f'{name}: {why}'
+            self._refuse(why)
 
-    def _refuse(self, why: str, counted: bool = False) -> None:
-        if not counted:  # the core counts what it refuses itself
-            self.refused += 1
+    def _refuse(self, why: str) -> None:
         self.last_refusal = why
         self.get_logger().warning(f'setpoint refused, not sent: {why}', throttle_duration_sec=1.0)
 
@@ -465,21 +475,6 @@ class CanBridgeNode(LifecycleNode):
         return handler
 
     # -- reports ------------------------------------------------------------------------------
-    def _publish_joint_states(self, snap: Snapshot) -> None:
-        axes = snap.axes
-        if not all(a.has_feedback for a in axes):
-            return
-        # Stamped with the time the drives reported the positions, not the time of publishing.
-        t = min(a.feedback_time for a in axes)
-        if t == self._last_feedback_time:
-            return
-        self._last_feedback_time = t
-        try:
-            self.joint_pub.publish(self._joint_cdr.encode(round(t * 1e9), [a.position for a in axes],
-                                                          [a.velocity for a in axes]))
-        except Exception:  # the context went down (Ctrl-C)
-            pass
-
     def _publish_diagnostics(self) -> None:
         st = self.bridge.snapshot(timing=True)
         state = st['state']
@@ -498,9 +493,9 @@ class CanBridgeNode(LifecycleNode):
         values.update({k: st[k] for k in keys})
         values['last_bad_frame'] = st['last_bad_frame'] or 'none'
         t_mark, n_mark = self._stream_mark
-        now = time.monotonic()
-        self._stream_mark = (now, self.stream_count)
-        values['stream_rate_hz'] = f'{(self.stream_count - n_mark) / max(now - t_mark, 1e-6):.1f}'
+        now, taken = time.monotonic(), self.stream_count
+        self._stream_mark = (now, taken)
+        values['stream_rate_hz'] = f'{(taken - n_mark) / max(now - t_mark, 1e-6):.1f}'
         values.update({'refused_setpoints': self.refused + st['refused'],
                        'last_refusal': self.last_refusal or st['last_refusal'],
                        'waiting': st['waiting'] if state == 'ready' else '',
@@ -523,21 +518,19 @@ class CanBridgeNode(LifecycleNode):
         """Who publishes setpoints, by node; more than one is named as a warning."""
         names = publisher_nodes(self, self._setpoints.topic_name)
         return ', '.join(names) if len(names) <= 1 else f'{len(names)} publishers ({", ".join(names)}): ' \
-            f'{self._streams.describe()}'
+            f'{describe_streams(self._feedback.streams(), self._feedback.followed)}'
 
     def destroy_node(self) -> None:
         self._running = False
         if self._thread.is_alive():
             self._thread.join(5.0)
+        self._feedback.stop()  # before rclpy frees the subscription and publisher it uses
         self.bridge.on_state = None  # the context may be down already (Ctrl-C): no more logging
         self.bridge.close()
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
-    # Shorter GIL slices: the feedback thread, which feeds the core its windows, gets the GIL back
-    # sooner from the log writer or an executor thread.
-    sys.setswitchinterval(0.0005)
     # Two threads: a recover (which waits for the core's walk) never holds up the reports.
     run_node('can_bridge_node', CanBridgeNode, lambda: MultiThreadedExecutor(num_threads=2), args)
 

@@ -132,17 +132,17 @@ class JointStateCdr:
         for name in names:
             w.string(name)
         zeros = np.zeros(len(names))
-        self._pos_at, self._vel_at = w.doubles(zeros), w.doubles(zeros)
+        self.pos_at, self.vel_at = w.doubles(zeros), w.doubles(zeros)  # offsets of the doubles
         w.doubles(())  # effort
         self.names = tuple(names)
-        self._template = bytes(w.buf)
+        self.template = bytes(w.buf)  # the native feedback path patches it as encode does
         self._fmt = f'<{len(names)}d'
 
     def encode(self, stamp_ns: int, pos: Any, vel: Any) -> bytes:
-        buf = bytearray(self._template)
+        buf = bytearray(self.template)
         struct.pack_into('<iI', buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
-        struct.pack_into(self._fmt, buf, self._pos_at, *pos)
-        struct.pack_into(self._fmt, buf, self._vel_at, *vel)
+        struct.pack_into(self._fmt, buf, self.pos_at, *pos)
+        struct.pack_into(self._fmt, buf, self.vel_at, *vel)
         return bytes(buf)
 
 
@@ -236,16 +236,3 @@ def peek_stamp(raw: bytes) -> float | None:
     sec, nanosec = struct.unpack_from('<iI', raw, 4)
     return sec + nanosec * 1e-9
 
-
-def peek_frame_id(raw: bytes) -> str | None:
-    """header.frame_id of a serialized message that starts with a std_msgs/Header, read without
-    unpacking the rest; None unless it is little-endian CDR with a whole, UTF-8 frame_id."""
-    if len(raw) < 16 or raw[:2] != b'\x00\x01':
-        return None
-    (n,) = struct.unpack_from('<I', raw, 12)  # the string's length, its NUL counted
-    if n < 1 or 16 + n > len(raw):
-        return None
-    try:
-        return raw[16:16 + n - 1].decode()
-    except UnicodeDecodeError:
-        return None

@@ -199,9 +199,10 @@ def test_destroy_node_closes_cleanly_also_after_the_context_went_down(request, t
 def test_recover_from_closed_replaces_the_core_on_the_owner_thread_only(harness, request, monkeypatch,
                                                                        thread_errors):
     """A failed bring-up leaves the bridge CLOSED; recover then builds a new core and brings it up.
-    Every call that changes a core (commands, windows, frames out, configuration), of the first
-    core and of the new one, comes from one thread, the feedback thread that owns the bridge, also
-    while the recover runs: never from the service's thread beside it."""
+    Every Python call that changes a core (commands, frames out, configuration), of the first core
+    and of the new one, comes from one thread, the owner thread, also while the recover runs: never
+    from the service's thread beside it. (The windows go in natively, through the core's mailbox,
+    from the feedback path, which is fed the new core: the cell cycles on it.)"""
     callers: list[tuple[str, str]] = []  # (thread name, method)
 
     core_class = mc.Core
@@ -229,7 +230,7 @@ def test_recover_from_closed_replaces_the_core_on_the_owner_thread_only(harness,
     wait_for(lambda: _state(states) == 'ready', 10.0, 'ready after the second bring-up')
     assert node.bridge.core is not first  # recover from CLOSED did build a new core
     threads = {name for name, _ in callers}
-    assert threads == {'can_bridge_feedback'}, sorted(set(callers))
+    assert threads == {'can_bridge_owner'}, sorted(set(callers))
     _cycling(node)
     assert not thread_errors, thread_errors
 
