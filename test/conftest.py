@@ -75,6 +75,18 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     terminalreporter.write_line(line)
 
 
+def _multiprocessing_helper(pid: int) -> bool:
+    """multiprocessing's fork server or resource tracker: this process's own for its lifetime
+    (synthesis_node starts the fork server once; killed and reaped here, a later module's
+    node found its pid gone: ChildProcessError). The workers below them are killed all the same."""
+    try:
+        with open(f'/proc/{pid}/cmdline', 'rb') as f:
+            cmd = f.read()
+    except OSError:
+        return False
+    return b'multiprocessing.forkserver import main' in cmd or b'multiprocessing.resource_tracker import main' in cmd
+
+
 @pytest.fixture(scope='module', autouse=True)
 def _no_process_outlives_its_module() -> Iterator[None]:
     """After a module's tests and fixtures: any process this one started (and its children) that
@@ -84,7 +96,7 @@ def _no_process_outlives_its_module() -> Iterator[None]:
 
     before = set(process_tree(os.getpid()))
     yield
-    left = [p for p in process_tree(os.getpid()) if p not in before]
+    left = [p for p in process_tree(os.getpid()) if p not in before and not _multiprocessing_helper(p)]
     killed = kill_tree(reversed(left))
     if killed:
         import sys

@@ -60,7 +60,7 @@ def _trajectories(draw):
     n = draw(st.integers(0, 12))
     msg = JointTrajectory(joint_names=draw(st.sampled_from([['crank_ab', 'crank_fe'], ['crank_ab'], ['a', 'bé']])))
     # ROS strings are C strings: no NUL inside (rclpy would cut the frame_id there)
-    msg.header.frame_id = draw(st.text(st.characters(blacklist_characters='\x00'), max_size=5))
+    msg.header.frame_id = draw(st.text(st.characters(codec='utf-8', blacklist_characters='\x00'), max_size=5))
     msg.header.stamp.sec = draw(st.integers(-2**31, 2**31 - 1))
     t = 0.0
     for _ in range(n):
