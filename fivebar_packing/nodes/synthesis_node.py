@@ -214,7 +214,12 @@ class SynthesisNode(Node):
         self._queue: Any = None
         self._outcome: tuple[str, Any] | None = None
         self._done = threading.Event()
-        self.create_timer(0.1, self._poll_worker, callback_group=self._timer_group)
+        # The worker's queue is polled only while a resynthesis runs: idle, a 10 Hz timer cost the
+        # node 1 % of a core in executor wakes. A reset timer does not wake an executor already
+        # waiting (rcl reads the timers at the wait's start): the guard condition does.
+        self._poll_timer = self.create_timer(0.1, self._poll_worker, callback_group=self._timer_group)
+        self._poll_timer.cancel()
+        self._wake = self.create_guard_condition(lambda: None, callback_group=self._timer_group)
 
         self.state = self._initial_state()
         self._publish(self.state)
@@ -346,6 +351,8 @@ class SynthesisNode(Node):
         self.get_logger().info('resynthesis started in a worker process')
         with self._lock:  # this resynthesis's own queue: what an earlier worker still says is not read
             self._queue = self._ctx.Queue()
+        self._poll_timer.reset()
+        self._wake.trigger()
         # Not daemonic: the worker runs its own pool of processes (pipeline._Jobs), which a
         # daemonic process may not; destroy_node ends it instead.
         nice = min(19, os.nice(0) + worker_nice())
@@ -375,6 +382,7 @@ class SynthesisNode(Node):
         with self._lock:
             self._proc = None
             self._queue = None
+        self._poll_timer.cancel()
         if kind == 'cancelled':
             return self._refuse(response, f'resynthesis cancelled ({payload}), previous mechanism kept', error=False)
         try:
@@ -403,6 +411,7 @@ class SynthesisNode(Node):
 
     def _refuse(self, response: Trigger.Response, message: str, error: bool) -> Trigger.Response:
         """End a resynthesis call that keeps the previous mechanism: not busy any more, logged."""
+        self._poll_timer.cancel()
         with self._lock:
             self._busy = False
         response.success = False
