@@ -3,8 +3,8 @@
     fivebar-web [--http HOST:PORT] [--namespace /fivebar] [--rate-hz 15]
 
 It follows the cell's topics (those of packing_cell's view, and while a page is open the setpoint
-stream and joint_states for the plots, decoded 100 and 50 times a second) and passes the page's four buttons to the
-cell's services (trajectory/start, stop, resume; can_bridge/recover). Bound to loopback
+stream's decimated copy and joint_states for the plots, taken 20 times a second) and passes the
+page's four buttons to the cell's services (trajectory/start, stop, resume; can_bridge/recover). Bound to loopback
 (127.0.0.1:8080, or the next free port of 20, by default) commands need no token; anywhere else
 they need the token of FIVEBAR_WEB_TOKEN or FIVEBAR_WEB_TOKEN_FILE, and without one the page is
 read-only (docs/operator-page.md). `packing_cell` starts it (its --http option).
@@ -38,8 +38,8 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from ..ros.cdr import cdr_first_point, peek_stamp
-from ..ros.messages import MessageError, msg_to_profile, stamp_seconds
+from ..ros.cdr import cdr_first_point, cdr_joint_positions, peek_stamp
+from ..ros.messages import MessageError, msg_to_profile
 from ..ros.names import cell_namespace
 from ..ros.spin import PolledTakers, spin_once
 from ..ros.transport import this_host_only
@@ -53,7 +53,12 @@ SERVICE_TIMEOUT_S = 10.0  # a service that has not answered by then gets a 504
 WATCH_LINGER_S = 5.0  # the plots' topics are followed this long after the last page update
 # Keep-last 5, best effort, as the bridge takes the stream: the newest is all a view needs, and a
 # best-effort reader never makes a publisher resend. joint_states as fivebar-monitor reads them.
-SETPOINT_SAMPLES_HZ = 50.0  # the setpoint stream as the plots sample it (CellView pairs it with the feedback)
+# The plots' topics are taken in bursts, every message queued since the last take (CellView
+# samples them by their stamps, 50 a second): 20 takes a second cost a quarter of the wakes that
+# 50 newest-only takes with a conversion each did, for the same plots.
+FAST_TAKE_HZ = 20.0
+# joint_states (125 Hz) as the bridge publishes it, deep enough for a take's burst and a late one
+FEEDBACK_QOS = QoSProfile(depth=16, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 # the decimated stream (100 Hz), best effort (a view never asks for a resend) and deep enough for
 # the two or three messages that come between two takes
 STREAM_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -105,11 +110,16 @@ class RosSide:
         except (struct.error, ValueError, IndexError, TypeError, UnicodeDecodeError) as exc:
             self.node.get_logger().warning(f'joint_trajectory: unreadable for the page: {exc!r}', once=True)
 
-    def _on_joints(self, msg: JointState) -> None:
-        if len(msg.position) < 2:
+    def _on_joints(self, raw: bytes, info: Any = None) -> None:
+        try:
+            t, names, pos = cdr_joint_positions(raw)
+        except (struct.error, ValueError, UnicodeDecodeError) as exc:
+            self.node.get_logger().warning(f'joint_states: unreadable for the page: {exc!r}', once=True)
             return
-        self._names = tuple(msg.name[:2])
-        self.view.take_feedback(stamp_seconds(msg.header.stamp), float(msg.position[0]), float(msg.position[1]))
+        if len(pos) < 2:
+            return
+        self._names = tuple(names[:2])
+        self.view.take_feedback(t, float(pos[0]), float(pos[1]))
 
     # -- commands ---------------------------------------------------------------------------
     async def command(self, name: str) -> Answer:
@@ -158,13 +168,14 @@ class RosSide:
         want = time.monotonic() < self.watched_until
         if want and not self._fast:
             # the stream's decimated copy (100 Hz; the 500 Hz stream itself would cost this process
-            # a DDS receive each period), every message, and joint_states (125 Hz) newest only,
-            # both by the same thread at the plots' sample rate (the plots pair each setpoint with
-            # feedback), not by the executor: no callback a message
-            self._fast = PolledTakers(self.node, SETPOINT_SAMPLES_HZ, thread='fivebar_web takes')
+            # a DDS receive each period) and joint_states (125 Hz), every message of both, raw and
+            # read by the project's CDR reader, by one thread in bursts (the plots pair each
+            # setpoint with feedback by their stamps), not by the executor: no callback a message
+            self._fast = PolledTakers(self.node, FAST_TAKE_HZ, thread='fivebar_web takes')
             self._fast.add(JointTrajectory, f'{self.ns}/joint_trajectory/decimated', self._on_stream,
                            qos=STREAM_QOS, newest_only=False)
-            self._fast.add(JointState, f'{self.ns}/joint_states', lambda msg, _: self._on_joints(msg), raw=False)
+            self._fast.add(JointState, f'{self.ns}/joint_states', self._on_joints, qos=FEEDBACK_QOS,
+                           newest_only=False)
         elif not want and self._fast:
             self._fast.destroy()
             self._fast = None

@@ -58,6 +58,16 @@ def cdr_first_point(raw: bytes) -> tuple[list[str], np.ndarray]:
     return names, cdr.doubles()
 
 
+def cdr_joint_positions(raw: bytes) -> tuple[float, list[str], np.ndarray]:
+    """header.stamp (s), name and position of a serialized sensor_msgs/JointState, the rest left
+    unread (a view of the feedback); raises as cdr_to_trajectory does."""
+    cdr = _CdrReader(raw)
+    sec, nanosec = cdr.i32(), cdr.u32()
+    cdr.string()
+    names = [cdr.string() for _ in range(cdr.count(4))]
+    return sec + nanosec * 1e-9, names, cdr.doubles()
+
+
 def trajectory_to_cdr(msg: CdrTrajectory) -> bytes:
     """The CDR of a JointTrajectory as rclpy's serialize_message writes it, but with padding
     zeroed and without the unset bytes its buffer may carry on past the end."""

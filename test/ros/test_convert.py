@@ -18,6 +18,7 @@ from fivebar_packing.ros.cdr import (
     SetpointsCdr,
     _trajectory_writer,
     cdr_first_point,
+    cdr_joint_positions,
     cdr_to_trajectory,
     peek_stamp,
     trajectory_to_cdr,
@@ -209,3 +210,18 @@ def test_joint_states_from_the_template_are_what_rclpy_writes(values, stamp_ns, 
     assert list(msg.position) == values[:2] and list(msg.velocity) == values[2:]
     theirs = serialize_message(msg)
     assert len(theirs) >= len(mine) and deserialize_message(theirs, JointState) == msg
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(st.lists(doubles, max_size=4), st.integers(-2**31, 2**31 - 1), st.integers(0, 999_999_999),
+       st.text(st.characters(codec='utf-8', blacklist_characters='\x00'), max_size=4),
+       st.sampled_from([['crank_ab', 'crank_fe'], ['a', 'bé', 'c'], []]))
+def test_the_page_reads_joint_states_as_rclpy_wrote_them(positions, sec, nanosec, frame_id, names):
+    msg = JointState(name=names, position=positions, velocity=[1.0] * len(positions))
+    msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = sec, nanosec, frame_id
+    raw = serialize_message(msg)
+    t, got_names, got = cdr_joint_positions(raw)
+    assert t == sec + nanosec * 1e-9 and got_names == names and got.tolist() == positions
+    for bad in (raw[:3], b'\x01\x00' + raw[2:]):  # too short; big-endian, not read here
+        with pytest.raises(ValueError):
+            cdr_joint_positions(bad)
