@@ -7,6 +7,7 @@ page's server, the recorder), each thread by its OS name (`bridge-feedback`, `se
 chromium, as for bench/cell_bench.py --observers. Prints the table and writes JSON.
 
   .venv/bin/python bench/cell_threads.py [--rate 500] [--duration 25] [--observers] [--out FILE]
+                                         [--cell-bin OTHER_CHECKOUT/.venv/bin]
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cell_bench  # sets the domain and the discovery range first
@@ -80,9 +82,11 @@ def main() -> None:
     ap.add_argument('--duration', type=float, default=25.0)
     ap.add_argument('--observers', action='store_true', help='recording on and the operator page open in chromium')
     ap.add_argument('--out', type=Path, default=ROOT / 'bench' / 'results' / 'cell_threads.json')
+    ap.add_argument('--cell-bin', type=Path, default=cell_bench.BIN,
+                    help="the bin folder whose packing_cell is measured (another checkout's .venv/bin)")
     args = ap.parse_args()
     domain = os.environ['ROS_DOMAIN_ID']
-    span: dict[str, object] = {}
+    span: dict[str, Any] = {}
 
     @contextlib.contextmanager
     def observe(cell_out: Path) -> Iterator[None]:
@@ -99,11 +103,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix='fivebar_threads_') as tmp:
         work = Path(tmp)
         cell_args = ('--record', str(work / 'cell.mcap')) if args.observers else ('--http', 'off')
-        row = cell_bench.measure(args.rate, args.duration, work, cell_args=cell_args, observe=observe)
-    threads = dict(sorted(span['threads'].items(), key=lambda kv: -kv[1]))  # type: ignore[union-attr]
-    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip()
-    doc = dict(machine=cell_bench.machine(), commit=commit, rate_hz=args.rate, observers=args.observers,
+        row = cell_bench.measure(args.rate, args.duration, work, cell_args=cell_args, observe=observe,
+                                 cell_bin=args.cell_bin.resolve())
+    threads = dict(sorted(span['threads'].items(), key=lambda kv: -kv[1]))
+    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=args.cell_bin.resolve().parents[1],
+                            capture_output=True, text=True).stdout.strip()
+    doc = dict(machine=cell_bench.machine(), commit=commit, cell_bin=str(args.cell_bin), rate_hz=args.rate,
+               observers=args.observers,
                cpu_percent=row['cpu_percent'], cpu_percent_by_process=row['cpu_percent_by_process'],
                thread_span_s=span['seconds'], cpu_percent_by_thread=threads)
     args.out.parent.mkdir(parents=True, exist_ok=True)
