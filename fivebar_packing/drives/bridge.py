@@ -58,7 +58,7 @@ ABORT_QUICK_STOP = 3  # 0x6007 abort connection option code: quick stop on a com
 LOG_DRAIN_S = 0.05  # both writers drain the log ring this often (the native one on its own thread)
 # The Python log writer's thread (.asc, .blf) holds the GIL for a few ms every LOG_DRAIN_S; it runs SCHED_FIFO (where
 # permitted) so that an ordinary task never preempts it while it holds the GIL that the node's
-# feedback thread, which hands the core its windows, waits for (priority inversion).
+# owner thread (bring-up, recover) waits for (priority inversion).
 LOG_PRIORITY = 14
 SIM_INJECTIONS = ('set_fault', 'drop_heartbeat', 'delay_tpdo', 'silence_tpdo', 'silence_sdo', 'set_lag')
 

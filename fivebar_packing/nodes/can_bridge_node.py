@@ -383,10 +383,10 @@ class CanBridgeNode(LifecycleNode):
             self._name_refusals()
 
     def _to_owner(self, fn: Callable[[], Any]) -> Future[Any]:
-        """Run fn on the feedback thread (the bridge's owner), after its current step."""
+        """Run fn on the owner thread (the bridge's one owner), after its current request."""
         fut: Future[Any] = Future()
         if not self._running or not self._thread.is_alive():
-            fut.set_exception(TimeoutError('the bridge is shut down (its feedback thread has ended)'))
+            fut.set_exception(TimeoutError('the bridge is shut down (its owner thread has ended)'))
             return fut
         self._requests.put((fn, fut))
         return fut
