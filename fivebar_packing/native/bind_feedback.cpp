@@ -139,7 +139,9 @@ void bind_feedback_testing(py::module_& t) {
             raw.reserve(messages.size());
             for (const py::bytes& b : messages) raw.push_back(from_bytes(b));
             py::gil_scoped_release nogil;
-            s.take(raw, core, period_s);
+            Snapshot now;
+            core.snapshot(now);
+            s.take(raw, core, period_s, now);
           },
           py::arg("messages"), py::arg("core"), py::arg("period_s"), "one take of these messages, oldest first")
       .def_property_readonly("take_interval", &SetpointTake::take_interval)

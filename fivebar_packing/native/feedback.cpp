@@ -85,16 +85,12 @@ void SetpointTake::submit(uint64_t stream, const std::vector<uint8_t>& raw, Core
         if (s.number == stream) ++s.refused;
     refuse({stream, why, other, {}});
   }
-  Snapshot snap;
-  core.snapshot(snap);
-  follow(snap.state == State::FOLLOWING ? snap.following_stream : 0);
 }
 
-void SetpointTake::take(const std::vector<std::vector<uint8_t>>& messages, Core& core, double period_s) {
+void SetpointTake::take(const std::vector<std::vector<uint8_t>>& messages, Core& core, double period_s,
+                        const Snapshot& now) {
   if (messages.empty()) return;
-  Snapshot snap;
-  core.snapshot(snap);
-  follow(snap.state == State::FOLLOWING ? snap.following_stream : 0);
+  follow(now.state == State::FOLLOWING ? now.following_stream : 0);
   // the newest message of each stream, streams in the order first seen in this take
   std::vector<std::pair<uint64_t, size_t>> newest;
   uint64_t last = 0;
@@ -242,7 +238,7 @@ std::vector<TakeRefusal> FeedbackPath::pop_refusals() {
   return rule_.pop_refusals();
 }
 
-void FeedbackPath::take_all(Core& core) {
+void FeedbackPath::take_all(Core& core, const Snapshot& now) {
   std::vector<std::vector<uint8_t>> messages;
   alignas(16) unsigned char info[512] = {};  // rmw_message_info_t (not read)
   while (true) {
@@ -257,13 +253,11 @@ void FeedbackPath::take_all(Core& core) {
     }
     messages.emplace_back(taken_.buffer, taken_.buffer + taken_.buffer_length);
   }
-  rule_.take(messages, core, core.period_ns() * 1e-9);
+  rule_.take(messages, core, core.period_ns() * 1e-9, now);
 }
 
-void FeedbackPath::publish_feedback(Core& core) {
-  Snapshot snap;
-  core.snapshot(snap);
-  std::optional<std::vector<uint8_t>> msg = feed_.next(snap);
+void FeedbackPath::publish_feedback(const Snapshot& now) {
+  std::optional<std::vector<uint8_t>> msg = feed_.next(now);
   if (!msg) return;
   SerializedMessage out{msg->data(), msg->size(), msg->size(), {}};
   const int ret = publish_(reinterpret_cast<const void*>(joint_states_), &out, nullptr);
@@ -282,6 +276,7 @@ void FeedbackPath::run() {
   const int64_t feedback_ns = std::llround(feedback_period_s_ * 1e9);
   std::unique_lock<std::mutex> lk(mu_);
   int64_t next_take = monotonic_ns(), next_feedback = next_take;
+  Snapshot snap;
   while (running_.load()) {
     ++counters_.wakes;
     const int64_t now = monotonic_ns();
@@ -289,12 +284,14 @@ void FeedbackPath::run() {
     // what falls due within half a take interval is done in this wake too: one wake for both
     // where their periods nearly meet
     const int64_t soon = now + interval / 2;
-    if (soon >= next_take) {
-      if (active_ && core_ != nullptr) take_all(*core_);
+    const bool take_due = soon >= next_take, feedback_due = soon >= next_feedback;
+    if (core_ != nullptr && ((take_due && active_) || feedback_due)) core_->snapshot(snap);  // one a wake
+    if (take_due) {
+      if (active_ && core_ != nullptr) take_all(*core_, snap);
       next_take = now + std::llround(rule_.take_interval() * 1e9);
     }
-    if (soon >= next_feedback) {
-      if (core_ != nullptr) publish_feedback(*core_);
+    if (feedback_due) {
+      if (core_ != nullptr) publish_feedback(snap);
       next_feedback += feedback_ns;
       if (next_feedback < now) next_feedback = now + feedback_ns;
     }

@@ -59,8 +59,10 @@ struct TakeCounters {
 class SetpointTake {
  public:
   explicit SetpointTake(const std::array<std::string, N_AXES>& names);
-  // One take (messages oldest first) into core; period_s the motor period.
-  void take(const std::vector<std::vector<uint8_t>>& messages, Core& core, double period_s);
+  // One take (messages oldest first) into core; period_s the motor period; now the core's
+  // snapshot at this take (the stream it follows: a window submitted is taken up at its next
+  // period, so one snapshot serves the whole take).
+  void take(const std::vector<std::vector<uint8_t>>& messages, Core& core, double period_s, const Snapshot& now);
   double take_interval() const { return take_interval_; }  // a quarter of the followed look-ahead, at most 8 ms
   uint64_t followed() const { return followed_; }
   std::vector<StreamSeen> streams() const { return streams_; }
@@ -129,8 +131,8 @@ class FeedbackPath {
 
  private:
   void run();
-  void take_all(Core& core);
-  void publish_feedback(Core& core);
+  void take_all(Core& core, const Snapshot& now);
+  void publish_feedback(const Snapshot& now);
   uintptr_t subscription_, joint_states_;
   double feedback_period_s_;
   int priority_;

@@ -7,7 +7,6 @@
 #include <stdexcept>
 
 #include "loop.hpp"
-#include "rcl_abi.hpp"
 
 namespace fivebar {
 

@@ -14,6 +14,8 @@
 #include <thread>
 #include <vector>
 
+#include "rcl_abi.hpp"
+
 namespace fivebar {
 
 // Published after a row, on another of the stream's publishers (cycle_event, suction).
@@ -86,7 +88,7 @@ class SetpointStream {
   void run();
   std::vector<uintptr_t> publishers_;
   int priority_;
-  int (*publish_)(const void*, const void*, void*) = nullptr;
+  RclPublishFn publish_ = nullptr;
   void (*reset_error_)() = nullptr;
   mutable std::mutex mu_;
   std::condition_variable cv_;

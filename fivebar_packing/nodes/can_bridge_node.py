@@ -71,7 +71,7 @@ from ..ros import params as prm
 from ..ros.cdr import JointStateCdr
 from ..ros.diagnostics import diagnostic_status
 from ..ros.spin import PolledCallbackGroup, run_node
-from ..ros.streams import describe_identity, describe_streams, publisher_nodes
+from ..ros.streams import describe_streams, publisher_nodes, stream_namer
 from ..ros.windows import raw_to_window
 
 SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -408,9 +408,9 @@ class CanBridgeNode(LifecycleNode):
         refusals = self._feedback.pop_refusals()
         if not refusals:
             return
-        names = {number: describe_identity(frame_id) for number, frame_id, _ in self._feedback.streams()}
+        namer = stream_namer(self._feedback.streams())
         for stream, why, other_stream, raw in refusals:
-            name = names.get(stream, f'stream {stream:016x}')
+            name = namer(stream)
             if raw is not None:
                 try:
                     raw_to_window(raw, self.cfg.names, self.cfg.limits)

@@ -21,13 +21,14 @@ import multiprocessing as mp
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -51,6 +52,7 @@ from ..synthesis.selection import SELECTIONS
 # the current mechanism and profile at once, and only the newest one matters.
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 WORKER_TIMEOUT_S = 600.0
+WORKER_POLL_S = 0.1  # the worker's queue is read this often while a resynthesis runs
 
 
 @dataclass(frozen=True)
@@ -201,7 +203,6 @@ class SynthesisNode(Node):
         self._read_parameters()
 
         self._service_group = ReentrantCallbackGroup()
-        self._timer_group = MutuallyExclusiveCallbackGroup()
         self.mechanism_pub = self.create_publisher(String, 'mechanism', LATCHED)
         self.profile_pub = self.create_publisher(JointTrajectory, 'crank_profile', LATCHED)
         self.progress_pub = self.create_publisher(String, 'synthesis/progress', 10)
@@ -214,12 +215,6 @@ class SynthesisNode(Node):
         self._queue: Any = None
         self._outcome: tuple[str, Any] | None = None
         self._done = threading.Event()
-        # The worker's queue is polled only while a resynthesis runs: idle, a 10 Hz timer cost the
-        # node 1 % of a core in executor wakes. A reset timer does not wake an executor already
-        # waiting (rcl reads the timers at the wait's start): the guard condition does.
-        self._poll_timer = self.create_timer(0.1, self._poll_worker, callback_group=self._timer_group)
-        self._poll_timer.cancel()
-        self._wake = self.create_guard_condition(lambda: None, callback_group=self._timer_group)
 
         self.state = self._initial_state()
         self._publish(self.state)
@@ -351,8 +346,6 @@ class SynthesisNode(Node):
         self.get_logger().info('resynthesis started in a worker process')
         with self._lock:  # this resynthesis's own queue: what an earlier worker still says is not read
             self._queue = self._ctx.Queue()
-        self._poll_timer.reset()
-        self._wake.trigger()
         # Not daemonic: the worker runs its own pool of processes (pipeline._Jobs), which a
         # daemonic process may not; destroy_node ends it instead.
         nice = min(19, os.nice(0) + worker_nice())
@@ -368,7 +361,13 @@ class SynthesisNode(Node):
             cancelled = self._outcome is not None  # a cancel came while the worker started
         if cancelled:
             proc.terminate()
-        finished = self._done.wait(WORKER_TIMEOUT_S)
+        # This call's thread reads the worker's queue (progress, the outcome) while it waits: no
+        # timer wakes the node between resyntheses (a 10 Hz one cost it 1 % of a core idle).
+        deadline = time.monotonic() + WORKER_TIMEOUT_S
+        while not self._done.is_set() and time.monotonic() < deadline:
+            self._poll_worker()
+            self._done.wait(WORKER_POLL_S)
+        finished = self._done.is_set()
         with self._lock:
             outcome = self._outcome
         kind: str
@@ -382,7 +381,6 @@ class SynthesisNode(Node):
         with self._lock:
             self._proc = None
             self._queue = None
-        self._poll_timer.cancel()
         if kind == 'cancelled':
             return self._refuse(response, f'resynthesis cancelled ({payload}), previous mechanism kept', error=False)
         try:
@@ -411,7 +409,6 @@ class SynthesisNode(Node):
 
     def _refuse(self, response: Trigger.Response, message: str, error: bool) -> Trigger.Response:
         """End a resynthesis call that keeps the previous mechanism: not busy any more, logged."""
-        self._poll_timer.cancel()
         with self._lock:
             self._busy = False
         response.success = False

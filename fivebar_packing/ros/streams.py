@@ -12,6 +12,7 @@ a stream of its own too.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 from rclpy.node import Node
 
@@ -66,12 +67,17 @@ def describe_identity(frame_id: str) -> str:
     return f'a publisher without an identity (frame_id {frame_id!r})'
 
 
-def describe_streams(streams: list[tuple[int, str, int]], followed: int) -> str:
-    """The followed stream and those refused while it was followed, from the feedback path's
-    table [(number, frame_id, windows refused)] (the core numbers an identity; 0: none)."""
+def stream_namer(streams: list[tuple[int, str, int]]) -> Callable[[int], str]:
+    """Names of stream numbers from the feedback path's table [(number, frame_id, windows
+    refused)]; a number no longer in it by itself."""
     names = {number: describe_identity(frame_id) for number, frame_id, _ in streams}
-    def name(stream: int) -> str:
-        return names.get(stream, f'stream {stream:016x}')
+    return lambda stream: names.get(stream, f'stream {stream:016x}')
+
+
+def describe_streams(streams: list[tuple[int, str, int]], followed: int) -> str:
+    """The followed stream and those refused while it was followed (the core numbers an
+    identity; 0: none)."""
+    name = stream_namer(streams)
     text = f'following {name(followed)}' if followed else 'following none yet'
     refused = sorted((number, n) for number, _, n in streams if n)
     if refused:
