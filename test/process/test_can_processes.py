@@ -113,23 +113,27 @@ def _pairs(frames):
     return np.array(out).reshape(-1, 3)
 
 
-def _off_curve(pairs, setpoints):
-    """Each target pair's distance from the first stream's path: the look-ahead of the newest
-    window stamped at or before it (a window the client missed leaves no gap). Pairs that no
-    window covers are left out."""
+def _off_curve(pairs, setpoints, reach=0.05):
+    """Each target pair's distance from the first stream's path: the look-ahead of the windows
+    stamped within reach seconds before it, any of which the core may hold at that SYNC (the log
+    stamps a SYNC when it is sent, a stalled period later than the time its targets were for).
+    A window the client missed leaves no gap. Pairs that no window covers are left out."""
     stamps = np.array([_stamp(m) for m in setpoints])
     dist, gaps = [], 0
     for t, *q in pairs:
-        k = int(np.searchsorted(stamps, t, side='right')) - 1
-        if k < 0:
-            continue
-        m = setpoints[k]
-        pt = stamps[k] + np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in m.points])
-        if not pt[0] <= t <= pt[-1] or len(m.points) < 2:
+        hi = int(np.searchsorted(stamps, t, side='right'))
+        windows = [m for m in setpoints[int(np.searchsorted(stamps, t - reach)):hi] if len(m.points) >= 2]
+        if not windows:
             gaps += 1
             continue
-        pq = np.array([p.positions for p in m.points])
-        a, ab = pq[:-1], np.diff(pq, axis=0)
+        ends = [_stamp(m) + p.time_from_start.sec + p.time_from_start.nanosec * 1e-9
+                for m in (windows[0], windows[-1]) for p in (m.points[0], m.points[-1])]
+        if not ends[0] <= t <= ends[3]:
+            gaps += 1
+            continue
+        pq = [np.array([p.positions for p in m.points]) for m in windows]
+        a = np.concatenate([w[:-1] for w in pq])
+        ab = np.concatenate([np.diff(w, axis=0) for w in pq])
         u = np.clip(np.einsum('ij,ij->i', np.asarray(q) - a, ab) / np.maximum(np.einsum('ij,ij->i', ab, ab), 1e-18),
                     0.0, 1.0)
         dist.append(float(np.linalg.norm(a + u[:, None] * ab - np.asarray(q), axis=1).min()))
