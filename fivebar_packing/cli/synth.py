@@ -234,33 +234,30 @@ class _Progress:
             print(f'{PROG}: {stage} {k}/{n}', file=sys.stderr)
 
 
-def _plot(which: str, doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> None:
+def _plot(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> None:
     from . import plots
 
-    if which == 'fronts':
-        plots.plot_fronts(doc, comp, out)
-    else:
-        plots.plot_profiles(doc, out)
-        plots.plot_path(doc, dense, out)
+    plots.plot_fronts(doc, comp, out)
+    plots.plot_profiles(doc, out)
+    plots.plot_path(doc, dense, out)
 
 
 def _plot_async(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> Any:
-    """The PNG plots, in two forked processes while this one goes on (the retiming in the warm
-    process, or the paper-style profile: the plots need neither); returns the wait for them,
-    which raises what a plot raised. Where this process runs threads (a fork could inherit a
-    held lock) or there is one core: here."""
+    """The PNG plots, in one forked process while this one goes on; returns the wait for them,
+    which raises what a plot raised. One process, not one a plot: beside it the warm process
+    retimes the cycle and this one fits the paper-style profile, and on two cores a second plot
+    process only slowed the retiming, which result.json waits for. Where this process runs
+    threads (a fork could inherit a held lock) or there is one core: here."""
     if threading.active_count() > 1 or default_workers() < 2 or 'fork' not in mp.get_all_start_methods():
-        for which in ('fronts', 'profiles'):
-            _plot(which, doc, comp, dense, out)
+        _plot(doc, comp, dense, out)
         return lambda: None
-    pool = mp.get_context('fork').Pool(2)
-    jobs = [pool.apply_async(_plot, (which, doc, comp, dense, out)) for which in ('fronts', 'profiles')]
+    pool = mp.get_context('fork').Pool(1)
+    job = pool.apply_async(_plot, (doc, comp, dense, out))
     pool.close()
 
     def wait() -> None:
         try:
-            for job in jobs:
-                job.get()
+            job.get()
         finally:
             pool.terminate()
             pool.join()
