@@ -201,6 +201,12 @@ class CellSequencer:
         assert seg.profile is not None and seg.offset is not None
         return self._cycle_setpoint(seg.profile, seg.offset, t - seg.t0)
 
+    @property
+    def vectorised(self) -> bool:
+        """Whether setpoints() of the present plan is one numpy pass (cycling or holding), not a
+        point at a time through ruckig (a move)."""
+        return self._seg.kind != 'move'
+
     def setpoints(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Setpoints at several times (m,) under the present plan: positions, velocities,
         accelerations, each (m, 2). Vectorised where the plan is cycling."""

@@ -59,7 +59,8 @@ import yaml
 from lifecycle_msgs.msg import Transition, TransitionEvent
 from lifecycle_msgs.srv import ChangeState
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor
+from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
@@ -358,7 +359,7 @@ class BridgeLifecycle:
             self._own_configure = self._own_configure or label == 'configure'
             self.pending = (label, self.client.call_async(ChangeState.Request(transition=Transition(label=label))))
 
-    def finish(self, ex: SingleThreadedExecutor, timeout: float = 5.0) -> None:
+    def finish(self, ex: Executor, timeout: float = 5.0) -> None:
         """Deactivate (hold and disable) and clean up (close), each waited for at most `timeout`."""
         if self.pending is not None or self.failed or not self.client.service_is_ready():
             return  # a failed transition leaves the node where rclpy put it: its SIGINT closes it
@@ -448,7 +449,11 @@ def main(argv: list[str] | None = None) -> int:
     recoveries = 0
     resume_client = node.create_client(Trigger, f'{ns}/trajectory/resume')
     lifecycle = BridgeLifecycle(node, ns)
-    ex = SingleThreadedExecutor(context=ctx)
+    # The EventsExecutor (rclpy's, its wait and dispatch in C++): this loop wakes some 20 times a
+    # second for the monitor's topics, and the Python executor's wait-set rebuild each wake cost
+    # the supervisor about 1 % of a core. Its subscriptions are all plain callbacks (no polled takes,
+    # whose callback groups it would ignore).
+    ex = EventsExecutor(context=ctx)
     ex.add_node(node)
     interrupted = False
     code = 0

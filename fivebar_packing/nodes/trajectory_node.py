@@ -107,12 +107,13 @@ STATIC_MARKERS_PERIOD_S = 1.0
 # SCHED_FIFO for the stream thread where permitted, below the CAN loop's (drives.driver.LOOP_PRIORITY):
 # it wakes at its deadline even when every core runs other work; it sleeps most of each period.
 STREAM_PRIORITY = 10
-# The stream computes this much ahead at once (numpy, serialised from a template), and its thread
-# wakes once a batch to queue the next on the native stream, which publishes each message at its
-# deadline. A new plan (start, stop, a fault, the crate full) or parameters recompute it from the
-# period at hand; a command takes effect after what is queued (up to 2 * BATCH_S: 80 ms, well
-# within the 0.2 s hold that a start from rest begins with).
+# The fill thread wakes every BATCH_S to queue the next BATCH_S of work on the native stream; a new
+# plan or parameters recompute from the period at hand, so a command takes effect after what is
+# queued (at most 2 * BATCH_S: 80 ms, well within the 0.2 s hold a start from rest begins with).
 BATCH_S = 0.04
+# One numpy pass computes COMPUTE_S of messages, taken while the plan holds (a move's, from ruckig a
+# point at a time: BATCH_S); a thread waking with cold caches pays about as much for 20 as for 100.
+COMPUTE_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -494,27 +495,26 @@ class TrajectoryNode(Node):
         """The periods up to time `until` computed (as step() does, a period at a time) and handed
         to the native stream with their deadlines, cycle events and suction states."""
         deadlines: list[int] = []
-        rows: list[bytes] = []
+        rows: list[np.ndarray] = []  # views of the batches' rows, copied once by the stack
         extras: list[tuple[int, int, bytes]] = []
 
         def submit() -> None:
             assert self._native is not None
             if rows:
-                self._native.submit(np.array(deadlines, dtype=np.int64),
-                                    np.frombuffer(b''.join(rows), dtype=np.uint8).reshape(len(rows), -1), extras)
+                self._native.submit(np.array(deadlines, dtype=np.int64), np.stack(rows), extras)
             for queued in (deadlines, rows, extras):
                 queued.clear()
 
         while self.stream_time < until:
             batch, i, events = self._advance_period()
-            raw = batch.raw[i].tobytes()
-            if rows and len(raw) != len(rows[0]):
+            row = batch.raw[i]
+            if rows and row.size != rows[0].size:
                 submit()  # a new message size (the look-ahead changed): rows of one size at a time
             k = len(rows)
-            rows.append(raw)
+            rows.append(row)
             deadlines.append(round((self._t0 + self.stream_time) * 1e9))
             if self._every and self._n % self._every == 0:
-                extras.append((k, 3, raw))
+                extras.append((k, 3, row.tobytes()))
             for ev in events:
                 self._carrying = ev.startswith('pick')
                 extras.append((k, 1, self._event_bytes(ev)))
@@ -575,9 +575,9 @@ class TrajectoryNode(Node):
         return events
 
     def _compute_batch(self, period: float, base: float, n: int) -> SetpointBatch:
-        """The messages of the BATCH_S from period n on, in one vectorised pass (lock held)."""
-        p = self.params
-        return self._batcher.batch(self.seq.setpoints, period, base, n, max(1, round(BATCH_S / period)), p.lookahead_s,
+        """The messages of the COMPUTE_S (a move: BATCH_S) from period n on, in one pass (lock held)."""
+        p, span = self.params, COMPUTE_S if self.seq.vectorised else BATCH_S
+        return self._batcher.batch(self.seq.setpoints, period, base, n, max(1, round(span / period)), p.lookahead_s,
                                    p.lookahead_stride, p.joint_names, self.seq.revision, p)
 
     def destroy_node(self) -> None:
