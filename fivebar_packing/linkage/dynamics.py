@@ -146,9 +146,28 @@ class SingularPoseError(ValueError):
     """The loop B-D-E does not close, or BD and ED are aligned (no unique motion of the coupler)."""
 
 
-def body_motion(mech: Mechanism, inertia: Inertia, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> BodyMotion:
-    """Motion of every body for crank angles, rates and accelerations q, qd, qdd (2, n)."""
-    q, qd, qdd = (np.atleast_2d(np.asarray(x, dtype=float)).reshape(2, -1) for x in (q, qd, qdd))
+@dataclass(frozen=True)
+class _Pose:
+    """What body_motion needs of the poses alone (m, rad), shared by every motion at them."""
+
+    q: np.ndarray
+    n1: np.ndarray  # normals (2, n) of crank AB and crank FE
+    u1: np.ndarray
+    n5: np.ndarray
+    u5: np.ndarray
+    u3: np.ndarray
+    u4: np.ndarray
+    c1: np.ndarray  # the loop's 2x2 columns and determinant (Cramer's rule)
+    c2: np.ndarray
+    det: np.ndarray
+    lengths: tuple[float, float, float, float]  # L1, L3, L4, L5
+    angle: np.ndarray  # (4, n)
+    origin: np.ndarray  # (4, 2, n)
+    r: np.ndarray  # (4, 2, n) centre of mass from each body's origin
+    rp: np.ndarray
+
+
+def _pose(mech: Mechanism, inertia: Inertia, q: np.ndarray) -> _Pose:
     pose = forward(mech, q[0], q[1])
     if not pose.assembles.all():
         raise SingularPoseError(f'the loop B-D-E does not close at {int((~pose.assembles).sum())} of the poses')
@@ -157,38 +176,55 @@ def body_motion(mech: Mechanism, inertia: Inertia, q: np.ndarray, qd: np.ndarray
     th3 = np.arctan2(D[1] - B[1], D[0] - B[0])
     th4 = np.arctan2(D[1] - E[1], D[0] - E[0])
     L1, L3, L4, L5 = (v * MM for v in (mech.L1, mech.L3, mech.L4, mech.L5))
-    w1, w5, a1, a5 = qd[0], qd[1], qdd[0], qdd[1]
-    Bd = L1 * w1 * _n(q[0])
-    Ed = L5 * w5 * _n(q[1])
-    Bdd = L1 * a1 * _n(q[0]) - L1 * w1**2 * _u(q[0])
-    Edd = L5 * a5 * _n(q[1]) - L5 * w5**2 * _u(q[1])
     # D = B + L3 u3 = E + L4 u4: L3 w3 n3 - L4 w4 n4 = E' - B', and for accelerations
     # L3 a3 n3 - L4 a4 n4 = E'' - B'' + L3 w3^2 u3 - L4 w4^2 u4. Cramer's rule on the 2x2.
     c1, c2 = L3 * _n(th3), -L4 * _n(th4)
     det = c1[0] * c2[1] - c1[1] * c2[0]
     if np.any(np.abs(det) < 1e-9 * L3 * L4):
         raise SingularPoseError('BD and ED are aligned: the coupler is at a dead point')
+    n = q.shape[1]
+    angle = np.stack([q[0], th3, th4, q[1]])
+    origin = np.stack([np.broadcast_to(A[:, None], (2, n)), B, E, np.broadcast_to(F[:, None], (2, n))])
+    c, s = np.cos(angle), np.sin(angle)
+    r = np.stack([c * inertia.com[:, 0, None] - s * inertia.com[:, 1, None],
+                  s * inertia.com[:, 0, None] + c * inertia.com[:, 1, None]], axis=1)  # (4, 2, n)
+    return _Pose(q=q, n1=_n(q[0]), u1=_u(q[0]), n5=_n(q[1]), u5=_u(q[1]), u3=_u(th3), u4=_u(th4), c1=c1, c2=c2,
+                 det=det, lengths=(L1, L3, L4, L5), angle=angle, origin=origin, r=r,
+                 rp=np.stack([-r[:, 1], r[:, 0]], axis=1))
+
+
+def _motion(p: _Pose, qd: np.ndarray, qdd: np.ndarray) -> BodyMotion:
+    L1, L3, L4, L5 = p.lengths
+    w1, w5, a1, a5 = qd[0], qd[1], qdd[0], qdd[1]
+    Bd = L1 * w1 * p.n1
+    Ed = L5 * w5 * p.n5
+    Bdd = L1 * a1 * p.n1 - L1 * w1**2 * p.u1
+    Edd = L5 * a5 * p.n5 - L5 * w5**2 * p.u5
+    c1, c2, det = p.c1, p.c2, p.det
 
     def solve(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (r[0] * c2[1] - r[1] * c2[0]) / det, (c1[0] * r[1] - c1[1] * r[0]) / det
 
     w3, w4 = solve(Ed - Bd)
-    a3, a4 = solve(Edd - Bdd + L3 * w3**2 * _u(th3) - L4 * w4**2 * _u(th4))
-    n = q.shape[1]
-    angle = np.stack([q[0], th3, th4, q[1]])
+    a3, a4 = solve(Edd - Bdd + L3 * w3**2 * p.u3 - L4 * w4**2 * p.u4)
+    n = p.q.shape[1]
     omega = np.stack([w1, w3, w4, w5])
     alpha = np.stack([a1, a3, a4, a5])
-    origin = np.stack([np.broadcast_to(A[:, None], (2, n)), B, E, np.broadcast_to(F[:, None], (2, n))])
     origin_v = np.stack([np.zeros((2, n)), Bd, Ed, np.zeros((2, n))])
     origin_a = np.stack([np.zeros((2, n)), Bdd, Edd, np.zeros((2, n))])
-    c, s = np.cos(angle), np.sin(angle)
-    r = np.stack([c * inertia.com[:, 0, None] - s * inertia.com[:, 1, None],
-                  s * inertia.com[:, 0, None] + c * inertia.com[:, 1, None]], axis=1)  # (4, 2, n)
-    rp = np.stack([-r[:, 1], r[:, 0]], axis=1)
-    pos = origin + r
-    vel = origin_v + omega[:, None] * rp
-    acc = origin_a + alpha[:, None] * rp - omega[:, None] ** 2 * r
-    return BodyMotion(angle=angle, omega=omega, alpha=alpha, pos=pos, vel=vel, acc=acc)
+    return BodyMotion(angle=p.angle, omega=omega, alpha=alpha, pos=p.origin + p.r,
+                      vel=origin_v + omega[:, None] * p.rp,
+                      acc=origin_a + alpha[:, None] * p.rp - omega[:, None] ** 2 * p.r)
+
+
+def _as_rows(*xs: np.ndarray) -> list[np.ndarray]:
+    return [np.atleast_2d(np.asarray(x, dtype=float)).reshape(2, -1) for x in xs]
+
+
+def body_motion(mech: Mechanism, inertia: Inertia, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> BodyMotion:
+    """Motion of every body for crank angles, rates and accelerations q, qd, qdd (2, n)."""
+    q, qd, qdd = _as_rows(q, qd, qdd)
+    return _motion(_pose(mech, inertia, q), qd, qdd)
 
 
 def crank_torques(mech: Mechanism, inertia: Inertia, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
@@ -196,8 +232,9 @@ def crank_torques(mech: Mechanism, inertia: Inertia, q: np.ndarray, qd: np.ndarr
 
     Positive torque turns a crank the way its angle grows. Joint friction is not modelled.
     """
-    q = np.atleast_2d(np.asarray(q, dtype=float)).reshape(2, -1)
-    m = body_motion(mech, inertia, q, qd, qdd)
+    q, qd, qdd = _as_rows(q, qd, qdd)
+    pose = _pose(mech, inertia, q)  # once for the motion and both partial velocities
+    m = _motion(pose, qd, qdd)
     zero = np.zeros_like(q)
     g = np.array([0.0, inertia.gravity_m_s2])[None, :, None]
     force = inertia.mass[:, None, None] * (m.acc + g)  # (4, 2, n): d'Alembert force plus weight
@@ -206,7 +243,7 @@ def crank_torques(mech: Mechanism, inertia: Inertia, q: np.ndarray, qd: np.ndarr
     for k in range(2):
         unit = zero.copy()
         unit[k] = 1.0
-        partial = body_motion(mech, inertia, q, unit, zero)  # partial velocities for q_k
+        partial = _motion(pose, unit, zero)  # partial velocities for q_k
         tau[k] = (force * partial.vel).sum(axis=(0, 1)) + (moment * partial.omega).sum(axis=0)
     return tau
 
