@@ -151,11 +151,11 @@ class _Pose:
     """What body_motion needs of the poses alone (m, rad), shared by every motion at them."""
 
     q: np.ndarray
-    n1: np.ndarray  # normals (2, n) of crank AB and crank FE
+    n1: np.ndarray  # crank AB's normal and direction (2, n)
     u1: np.ndarray
-    n5: np.ndarray
+    n5: np.ndarray  # crank FE's
     u5: np.ndarray
-    u3: np.ndarray
+    u3: np.ndarray  # the directions of BD and ED
     u4: np.ndarray
     c1: np.ndarray  # the loop's 2x2 columns and determinant (Cramer's rule)
     c2: np.ndarray
