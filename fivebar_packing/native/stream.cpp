@@ -76,7 +76,6 @@ void StreamQueue::clear() {
   last_deadline_ = 0;
 }
 
-
 SetpointStream::SetpointStream(std::vector<uintptr_t> publishers, int priority)
     : publishers_(std::move(publishers)), priority_(priority) {
   if (publishers_.empty()) throw std::invalid_argument("no publishers");

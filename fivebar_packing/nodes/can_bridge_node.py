@@ -378,7 +378,7 @@ class CanBridgeNode(LifecycleNode):
                 self._serve(self._requests.get(timeout=OWNER_POLL_S))
             except queue.Empty:
                 pass
-            self._attach()
+            self._attach()  # a recover from closed may have replaced the core: fed from now on
             self.bridge.poll()  # reports a state change (can_bridge/state)
             self._name_refusals()
 
@@ -399,8 +399,6 @@ class CanBridgeNode(LifecycleNode):
             fut.set_result(fn())
         except BaseException as exc:  # handed to the caller, which answers with it
             fut.set_exception(exc)
-        finally:
-            self._attach()  # a recover from closed replaced the core: fed from now on
 
     def _name_refusals(self) -> None:
         """Name what the feedback path refused since the last look: an unreadable message by what
