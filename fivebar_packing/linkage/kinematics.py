@@ -31,7 +31,8 @@ class DyadSolution:
     reach_min: np.ndarray  # (pop,) nearest pivot-to-tip distance, mm
 
 
-def crank_branch_signs(dist: np.ndarray, same_as_next: np.ndarray, branch: np.ndarray) -> np.ndarray:
+def crank_branch_signs(dist: np.ndarray, same_as_next: np.ndarray, branch: np.ndarray,
+                       extremes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Sign of the crank's side of the pivot-tip line at each point.
 
     With crank = (max - min)/2 and coupler = (max + min)/2 of the pivot-tip distance, the dyad is
@@ -42,14 +43,15 @@ def crank_branch_signs(dist: np.ndarray, same_as_next: np.ndarray, branch: np.nd
 
     dist: (pop, n) distances; same_as_next: (n,) points that repeat (the P junction, the closing
     P), where the flip happens once, after the repeat; branch: (pop,) +/-1, the sign on the first
-    segment (the two mirror-image assemblies).
+    segment (the two mirror-image assemblies); extremes: dist's row maxima and minima (pop,)
+    where the caller has them.
 
     The flips around the closed cycle must be even in number for theta to return to its start. If
     they are odd, the last extreme is taken as a turning point (the crank touches the stretched or
     folded pose and comes back) instead of a pass.
     """
-    dmax = dist.max(axis=1, keepdims=True)
-    dmin = dist.min(axis=1, keepdims=True)
+    dmax, dmin = extremes if extremes is not None else (dist.max(axis=1), dist.min(axis=1))
+    dmax, dmin = dmax[:, None], dmin[:, None]
     tol = EXTREME_RTOL * dmax
     extreme = (dist >= dmax - tol) | (dist <= dmin + tol)
     flip = extreme & ~same_as_next[None, :]
@@ -62,16 +64,30 @@ def crank_branch_signs(dist: np.ndarray, same_as_next: np.ndarray, branch: np.nd
     return branch[:, None] * np.where(flips_before % 2 == 0, 1.0, -1.0)
 
 
-def dyad_inverse(pivot: np.ndarray, tip: np.ndarray, same_as_next: np.ndarray, branch: np.ndarray,
-                 lengths: tuple[np.ndarray | float, np.ndarray | float] | None = None) -> DyadSolution:
-    """Dyad lengths (Eqs. 1-3 / 10-12) and crank angles (Eqs. 4-5) for each candidate pivot.
+@dataclass(frozen=True)
+class DyadBranches:
+    """dyad_inverse for both mirror assemblies of each candidate at once: what they share once,
+    the crank angles per branch (leading axis: the branch, in the order asked for)."""
 
-    pivot: (pop, 2); tip: (n, 2) or (pop, n, 2) points the tip must pass, in cycle order.
-    lengths: given (crank, coupler) instead of the synthesised ones, for an existing mechanism;
-    points it cannot reach get the nearest reachable angle.
-    """
-    d = tip - pivot[:, None, :]
-    dist = np.hypot(d[..., 0], d[..., 1])
+    crank: np.ndarray  # (pop,) mm
+    coupler: np.ndarray  # (pop,) mm
+    theta: np.ndarray  # (branches, pop, n) rad, unwrapped
+    reach_min: np.ndarray  # (pop,) mm
+
+    def solution(self, k: int) -> DyadSolution:
+        return DyadSolution(crank=self.crank, coupler=self.coupler, theta=self.theta[k], reach_min=self.reach_min)
+
+
+def dyad_branches(px: np.ndarray, py: np.ndarray, tx: np.ndarray, ty: np.ndarray, same_as_next: np.ndarray,
+                  branches: np.ndarray, lengths: tuple[np.ndarray | float, np.ndarray | float] | None = None
+                  ) -> DyadBranches:
+    """dyad_inverse on coordinates given apart, for every branch sign in branches: (b,) or
+    (b, pop) of +/-1. px, py: (pop,) pivots; tx, ty: (n,) or (pop, n) tips. The lengths, the
+    distances and the angles are the same for every branch (only the side of the crank differs),
+    so they are computed once."""
+    dx = tx - px[:, None]
+    dy = ty - py[:, None]
+    dist = np.hypot(dx, dy)
     dmax = dist.max(axis=1)
     dmin = dist.min(axis=1)
     if lengths is None:
@@ -82,10 +98,26 @@ def dyad_inverse(pivot: np.ndarray, tip: np.ndarray, same_as_next: np.ndarray, b
     with np.errstate(divide='ignore', invalid='ignore'):
         cos_kot = (crank[:, None] ** 2 + dist**2 - coupler[:, None] ** 2) / (2.0 * crank[:, None] * dist)
     kot = np.arccos(np.clip(cos_kot, -1.0, 1.0))
-    gamma = np.arctan2(d[..., 1], d[..., 0])
-    sign = crank_branch_signs(dist, same_as_next, branch)
-    theta = np.unwrap(gamma + sign * kot, axis=1)
-    return DyadSolution(crank=crank, coupler=coupler, theta=theta, reach_min=dmin)
+    gamma = np.arctan2(dy, dx)
+    pop = dist.shape[0]
+    signs = np.broadcast_to(np.asarray(branches, dtype=float).reshape(len(branches), -1), (len(branches), pop))
+    base = crank_branch_signs(dist, same_as_next, np.ones(pop), extremes=(dmax, dmin))
+    theta = np.unwrap(gamma + (signs[:, :, None] * base) * kot, axis=-1)
+    return DyadBranches(crank=crank, coupler=coupler, theta=theta, reach_min=dmin)
+
+
+def dyad_inverse(pivot: np.ndarray, tip: np.ndarray, same_as_next: np.ndarray, branch: np.ndarray,
+                 lengths: tuple[np.ndarray | float, np.ndarray | float] | None = None) -> DyadSolution:
+    """Dyad lengths (Eqs. 1-3 / 10-12) and crank angles (Eqs. 4-5) for each candidate pivot.
+
+    pivot: (pop, 2); tip: (n, 2) or (pop, n, 2) points the tip must pass, in cycle order;
+    branch: (pop,) +/-1.
+    lengths: given (crank, coupler) instead of the synthesised ones, for an existing mechanism;
+    points it cannot reach get the nearest reachable angle.
+    """
+    sol = dyad_branches(pivot[:, 0], pivot[:, 1], tip[..., 0], tip[..., 1], same_as_next,
+                        np.asarray(branch, dtype=float)[None], lengths)
+    return sol.solution(0)
 
 
 def count_reversals(theta: np.ndarray, cyclic: bool = True) -> np.ndarray:

@@ -23,7 +23,7 @@ from pymoo.operators.sampling.rnd import FloatRandomSampling
 from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
 from pymoo.termination import get_termination
 
-from ..linkage.kinematics import DyadSolution, count_reversals, dyad_inverse, max_step, unit
+from ..linkage.kinematics import count_reversals, dyad_branches, max_step
 from ..linkage.path import DesiredPath, same_as_next
 from .nsga_arrays import ArrayNSGA2, seeded_survivors
 
@@ -105,38 +105,29 @@ def evaluate_stage1(
     """
     x = np.atleast_2d(np.asarray(x, dtype=float))
     pop = x.shape[0]
-    sames = same_as_next(path)
     branches = (1, -1) if branch is None else (branch,)
-    sols: list[DyadSolution] = []
-    Fs, Gs, revs = [], [], []
-    for b in branches:
-        sol = dyad_inverse(x, path.xy, sames, np.full(pop, float(b)))
-        rev = count_reversals(sol.theta)
-        F = np.column_stack([max_step(sol.theta), sol.crank + sol.coupler])
-        G = np.column_stack([
-            rev - settings.max_reversals,
-            settings.crank_clearance_mm - (x[:, 1] - sol.crank),
-            MIN_LINK_MM - np.minimum(sol.crank, sol.reach_min),
-        ]).astype(float)
-        sols.append(sol)
-        Fs.append(F)
-        Gs.append(G)
-        revs.append(rev)
-    pick = _best_branch(np.stack([_violation(g) for g in Gs]), np.stack([f[:, 0] for f in Fs]))
+    nb = len(branches)
+    sol = dyad_branches(x[:, 0], x[:, 1], path.xy[:, 0], path.xy[:, 1], same_as_next(path), np.array(branches))
+    # every branch's rows at once: (nb * pop, n)
+    theta = sol.theta.reshape(nb * pop, -1)
+    rev = count_reversals(theta).reshape(nb, pop)
+    f1 = max_step(theta).reshape(nb, pop)
+    length = sol.crank + sol.coupler
+    g_clear = settings.crank_clearance_mm - (x[:, 1] - sol.crank)
+    g_link = MIN_LINK_MM - np.minimum(sol.crank, sol.reach_min)
+    G = np.stack([np.column_stack([rev[k] - settings.max_reversals, g_clear, g_link]).astype(float)
+                  for k in range(nb)])
+    pick = _best_branch(_violation(G), f1)
     rows = np.arange(pop)
-
-    def sel(arrs: list[np.ndarray]) -> np.ndarray:
-        return np.stack(arrs)[pick, rows]
-
     return Stage1Eval(
         x=x,
-        L1=sel([s.crank for s in sols]),
-        L2=sel([s.coupler for s in sols]),
-        theta1=sel([s.theta for s in sols]),
+        L1=sol.crank,
+        L2=sol.coupler,
+        theta1=sol.theta[pick, rows],
         branch=np.asarray(branches, dtype=int)[pick],
-        reversals=sel(revs),
-        F=sel(Fs),
-        G=sel(Gs),
+        reversals=rev[pick, rows],
+        F=np.column_stack([f1[pick, rows], length]),
+        G=G[pick, rows],
     )
 
 
@@ -188,55 +179,54 @@ def evaluate_stage2(
     pop = x.shape[0]
     L3, L6, alpha, beta = x.T
     A = s1.A
-    B = A + s1.L1 * unit(s1.theta1)  # (n, 2)
-    theta2 = np.arctan2(path.xy[:, 1] - B[:, 1], path.xy[:, 0] - B[:, 0])
+    # Coordinates apart ((pop, n) arrays of x and of y): the same operations as on (..., 2) pairs.
+    Bx = A[0] + s1.L1 * np.cos(s1.theta1)  # (n,)
+    By = A[1] + s1.L1 * np.sin(s1.theta1)
+    theta2 = np.arctan2(path.xy[:, 1] - By, path.xy[:, 0] - Bx)
     # Eq. 8: D on the ternary link BCD, at angle beta from BC.
-    D = B[None] + L3[:, None, None] * unit(theta2[None, :] + beta[:, None])
-    Fp = A[None, :] + L6[:, None] * unit(alpha)
-    sames = same_as_next(path)
+    ang = theta2[None, :] + beta[:, None]
+    Dx = Bx[None] + L3[:, None] * np.cos(ang)
+    Dy = By[None] + L3[:, None] * np.sin(ang)
+    Fx = A[0] + L6 * np.cos(alpha)
+    Fy = A[1] + L6 * np.sin(alpha)
     branches = (1, -1) if branch is None else (branch,)
-    packs = []
-    for b in branches:
-        sol = dyad_inverse(Fp, D, sames, np.full(pop, float(b)))
-        E = Fp[:, None, :] + sol.crank[:, None, None] * unit(sol.theta)
-        be = E - B[None]
-        dist = np.hypot(be[..., 0], be[..., 1])
-        L4 = sol.coupler
-        rev = count_reversals(sol.theta)
-        hi = L3 + L4
-        lo = np.abs(L3 - L4)
-        # Eq. 21, in mm rather than mm^2: |BE| strictly between |L3 - L4| and L3 + L4.
-        g_hi = dist.max(axis=1) - hi
-        g_lo = lo - dist.min(axis=1)
-        # D must stay on one side of B->E at every point: a change of side means the loop went
-        # through a singular pose between two points, which Eq. 21 at the points cannot see.
-        bd = D - B[None]
-        cross = be[..., 0] * bd[..., 1] - be[..., 1] * bd[..., 0]
-        side = np.sign(cross)
-        side_changes = (side != side[:, :1]).sum(axis=1)
-        G = np.column_stack([
-            rev - settings.max_reversals,
-            g_hi + settings.be_margin_mm,
-            g_lo + settings.be_margin_mm,
-            side_changes.astype(float),
-            MIN_LINK_MM - np.minimum(sol.crank, sol.reach_min),
-            (velocity_std_proxy(s1.theta1, sol.theta) - settings.vel_std_limit
-             if settings.vel_std_limit is not None else np.zeros(pop)),
-        ]).astype(float)
-        F = np.column_stack([max_step(sol.theta), L3 + L4 + sol.crank + L6])
-        packs.append(dict(
-            L4=L4, L5=sol.crank, theta5=sol.theta, rev=rev, F=F, G=G,
-            assembly=np.where(cross[:, 0] >= 0, 1, -1), margin=np.minimum(-g_hi, -g_lo),
-        ))
-    pick = _best_branch(np.stack([_violation(p['G']) for p in packs]), np.stack([p['F'][:, 0] for p in packs]))
+    nb = len(branches)
+    sol = dyad_branches(Fx, Fy, Dx, Dy, same_as_next(path), np.array(branches))
+    theta = sol.theta  # (nb, pop, n)
+    L4, L5 = sol.coupler, sol.crank
+    bex = Fx[None, :, None] + L5[None, :, None] * np.cos(theta) - Bx
+    bey = Fy[None, :, None] + L5[None, :, None] * np.sin(theta) - By
+    dist = np.hypot(bex, bey)
+    rows5 = theta.reshape(nb * pop, -1)
+    rev = count_reversals(rows5).reshape(nb, pop)
+    hi = L3 + L4
+    lo = np.abs(L3 - L4)
+    # Eq. 21, in mm rather than mm^2: |BE| strictly between |L3 - L4| and L3 + L4.
+    g_hi = dist.max(axis=-1) - hi
+    g_lo = lo - dist.min(axis=-1)
+    # D must stay on one side of B->E at every point: a change of side means the loop went
+    # through a singular pose between two points, which Eq. 21 at the points cannot see.
+    cross = bex * (Dy - By[None]) - bey * (Dx - Bx[None])
+    side = np.sign(cross)
+    side_changes = (side != side[..., :1]).sum(axis=-1)
+    smooth = (velocity_std_proxy(s1.theta1, rows5).reshape(nb, pop) - settings.vel_std_limit
+              if settings.vel_std_limit is not None else np.zeros((nb, pop)))
+    G = np.stack(np.broadcast_arrays(
+        rev - settings.max_reversals,
+        g_hi + settings.be_margin_mm,
+        g_lo + settings.be_margin_mm,
+        side_changes.astype(float),
+        MIN_LINK_MM - np.minimum(L5, sol.reach_min),
+        smooth,
+    ), axis=-1).astype(float)
+    f1 = max_step(rows5).reshape(nb, pop)
+    pick = _best_branch(_violation(G), f1)
     rows = np.arange(pop)
-
-    def sel(name: str) -> np.ndarray:
-        return np.stack([p[name] for p in packs])[pick, rows]
-
     return Stage2Eval(
-        x=x, L4=sel('L4'), L5=sel('L5'), theta5=sel('theta5'), branch=np.asarray(branches, dtype=int)[pick],
-        reversals=sel('rev'), assembly=sel('assembly'), be_margin=sel('margin'), F=sel('F'), G=sel('G'),
+        x=x, L4=L4, L5=L5, theta5=theta[pick, rows], branch=np.asarray(branches, dtype=int)[pick],
+        reversals=rev[pick, rows], assembly=np.where(cross[pick, rows, 0] >= 0, 1, -1),
+        be_margin=np.minimum(-g_hi, -g_lo)[pick, rows],
+        F=np.column_stack([f1[pick, rows], L3 + L4 + L5 + L6]), G=G[pick, rows],
     )
 
 
