@@ -11,9 +11,19 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt
 import numpy as np
 
+# Fixed margins for the figures of every run (what tight_layout gives them, with room for longer
+# tick labels): tight_layout renders the whole figure once more before the PNG's own render, a
+# fifth of fivebar-synth run's plotting time.
+FRONTS_MARGINS = dict(left=0.065, right=0.985, bottom=0.12, top=0.925, wspace=0.17)
+PROFILES_MARGINS = dict(left=0.07, right=0.985, bottom=0.075, top=0.955, wspace=0.16, hspace=0.1)
+PATH_MARGINS = dict(left=0.1, right=0.98, bottom=0.03, top=0.97)
 
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
+
+def _save(fig: Any, path: Path, margins: dict[str, float] | None = None) -> Path:
+    if margins is None:
+        fig.tight_layout()
+    else:
+        fig.subplots_adjust(**margins)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -43,7 +53,7 @@ def plot_fronts(res: dict[str, Any], comp: dict[str, Any], out: Path) -> Path:
            'f1 = max |dtheta1| (rad)', 'f2 = L1 + L2 (mm)')
     _front(axes[1], res['stage2'], comp['stage2_rows'], 'Stage 2: compensation (paper rows on its own pivot)',
            'f1 = max |dtheta5| (rad)', 'f2 = L3 + L4 + L5 + L6 (mm)')
-    return _save(fig, out / 'pareto_fronts.png')
+    return _save(fig, out / 'pareto_fronts.png', FRONTS_MARGINS)
 
 
 def plot_profiles(res: dict[str, Any], out: Path) -> Path:
@@ -69,7 +79,7 @@ def plot_profiles(res: dict[str, Any], out: Path) -> Path:
         axes[2, col].set_xlabel(f"time (s), double cycle of {prof['cycle_s']:g} s")
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
-    return _save(fig, out / 'crank_profiles.png')
+    return _save(fig, out / 'crank_profiles.png', PROFILES_MARGINS)
 
 
 def plot_path(res: dict[str, Any], rebuilt: np.ndarray, out: Path) -> Path:
@@ -89,7 +99,7 @@ def plot_path(res: dict[str, Any], rebuilt: np.ndarray, out: Path) -> Path:
     ax.set_title(f'Desired points and rebuilt path (RMSE {rmse:.2f} mm)')
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, out / 'path.png')
+    return _save(fig, out / 'path.png', PATH_MARGINS)
 
 
 def plot_generated_path(generated: np.ndarray, key: np.ndarray, table2: np.ndarray, crate: tuple[float, float, float],

@@ -10,11 +10,17 @@ sorting) do the numerics, so pymoo stays the optimiser; what is done here on arr
 tournament's comparisons, the constraint violation, the crowding distance of all fronts at once)
 repeats pymoo's float operations on the same operands. Each piece falls back to pymoo's own code
 where it is configured in a way these shortcuts do not cover.
+
+ArrayNSGA2.generations goes one step further: the whole run on arrays, with no Individual made
+after the start population. pymoo's Algorithm loop (the population objects, their merge, the
+evaluator's bookkeeping, the optimum's filter every generation) cost as much again as the steps.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -167,8 +173,15 @@ class ArrayMating(Mating):
         if random_state is None or len(pop) == 0 or not self.arrays_apply(problem, algorithm):
             return super().do(problem, pop, n_offsprings, random_state=random_state,
                               n_max_iterations=n_max_iterations, **kwargs)
-        n_max_iterations = self.n_max_iterations if n_max_iterations is None else n_max_iterations
         X, F, cv, crowding = population_arrays(pop)
+        return new_population(self.offspring(problem, X, F, cv, crowding, n_offsprings, random_state,
+                                             n_max_iterations, kwargs))
+
+    def offspring(self, problem: Any, X: np.ndarray, F: np.ndarray, cv: np.ndarray, crowding: np.ndarray,
+                  n_offsprings: int, random_state: np.random.Generator, n_max_iterations: int | None,
+                  kwargs: dict[str, Any]) -> np.ndarray:
+        """The offspring's X (up to n_offsprings rows, unique) of a population given as arrays."""
+        n_max_iterations = self.n_max_iterations if n_max_iterations is None else n_max_iterations
         off = np.empty((0, problem.n_var))
         n_infills = 0
         while len(off) < n_offsprings:
@@ -178,7 +191,7 @@ class ArrayMating(Mating):
             n_infills += 1
             if n_infills >= n_max_iterations:
                 break
-        return new_population(off)
+        return off
 
     def _offspring(self, problem, X, F, cv, crowding, n_remaining, random_state, kwargs) -> np.ndarray:
         """One round of selection, crossover and mutation: (2 * matings, n_var)."""
@@ -332,6 +345,12 @@ class ArrayRankAndCrowding(RankAndCrowding):
         return pop[survivors]
 
 
+def evaluate_arrays(problem: Any, X: np.ndarray, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """F and G of the rows of X, as ArrayEvaluator asks the problem for them."""
+    out = problem.evaluate(X, return_values_of=['F', 'G', 'H'], return_as_dictionary=True, **kwargs)
+    return np.asarray(out['F'], dtype=float), np.asarray(out['G'], dtype=float)
+
+
 def seeded_survivors(problem: Any, X: np.ndarray, n_survive: int, random_state: np.random.Generator) -> Population:
     """An evaluated population of the rows of X that NSGA-II's survival keeps, the same as
     ArrayRankAndCrowding().do(problem, evaluated Population(X)), making individuals only for those."""
@@ -352,6 +371,32 @@ def seeded_survivors(problem: Any, X: np.ndarray, n_survive: int, random_state: 
     return pop
 
 
+@dataclass(frozen=True)
+class Generation:
+    """An NSGA-II population after a generation, as arrays in pymoo's order of its individuals;
+    rank -1 and crowding NaN where survival set none (the infeasible members)."""
+
+    X: np.ndarray
+    F: np.ndarray
+    G: np.ndarray
+    cv: np.ndarray
+    rank: np.ndarray
+    crowding: np.ndarray
+    n_gen: int  # generations so far, the initial one included
+    n_eval: int  # evaluations counted as pymoo's Evaluator counts them
+
+    @property
+    def feasible(self) -> bool:
+        return bool((self.cv <= 0.0).any())
+
+    def optimum(self) -> np.ndarray:
+        """Indices of what NSGA2 sets as its optimum: the rank-0 members, else the least
+        infeasible one."""
+        if not self.feasible:
+            return np.array([int(np.argmin(self.cv))])
+        return np.flatnonzero(self.rank == 0)
+
+
 class ArrayNSGA2(NSGA2):
     """pymoo's NSGA2 with the array survival, tournament, mating and evaluator above."""
 
@@ -367,6 +412,85 @@ class ArrayNSGA2(NSGA2):
             self.mating = ArrayMating(m.selection, m.crossover, m.mutation, repair=m.repair,
                                       eliminate_duplicates=m.eliminate_duplicates,
                                       n_max_iterations=m.n_max_iterations)
+
+    def runs_on_arrays(self, problem: Any) -> bool:
+        """Whether generations() applies: this class's own survival, mating and evaluator with
+        the defaults that the array steps repeat, nothing that watches the individuals
+        (callback, archive, history), and a termination by generations alone."""
+        from pymoo.core.callback import Callback
+        from pymoo.termination.max_gen import MaximumGenerationTermination
+
+        ev = self.evaluator
+        return (type(self.survival) is ArrayRankAndCrowding and self.survival.applies(problem)
+                and self.survival.default_crowding
+                and type(self.mating) is ArrayMating and self.mating.arrays_apply(problem, self)
+                and type(ev) is ArrayEvaluator and ev.skip_already_evaluated and ev.callback is None
+                and list(ev.evaluate_values_of) == ['F', 'G', 'H']
+                and type(self.callback) is Callback and self.archive is None and not self.save_history
+                and type(self.termination) is MaximumGenerationTermination
+                and type(self.repair) is NoRepair)
+
+    def generations(self, problem: Any) -> Iterator[Generation]:
+        """The run that next() would make after setup(problem, ...), generation by generation,
+        without Individual objects: the same steps on arrays, the same random draws in the same
+        order, so the same populations (test_nsga_arrays compares). Only where runs_on_arrays.
+
+        pymoo's steps: the initial population (the sampling, duplicates removed, evaluated where
+        it is not) goes through survival keeping all; then each generation mates, evaluates the
+        offspring, merges them after the population and keeps pop_size by survival. A mating that
+        yields no offspring ends the run after a last survival of the population alone.
+        """
+        rs = self.random_state
+        kwargs = dict(algorithm=self)
+        mating, survival = self.mating, self.survival
+        assert isinstance(mating, ArrayMating) and isinstance(survival, ArrayRankAndCrowding)
+        start = self.initialization.sampling
+        if isinstance(start, Population):
+            X = np.array([ind._X for ind in start], dtype=float)
+            done = np.array([len(ind.evaluated) > 0 for ind in start], dtype=bool)
+        else:
+            X = np.asarray(start(problem, self.pop_size, random_state=rs, **kwargs).get('X'), dtype=float)
+            done = np.zeros(len(X), dtype=bool)
+        D = cdist(X, X)
+        D[np.triu_indices(len(X))] = np.inf
+        D[np.isnan(D)] = np.inf
+        keep = ~np.any(D <= self.eliminate_duplicates.epsilon, axis=1)
+        X, done = X[keep], done[keep]
+        F = np.empty((len(X), problem.n_obj))
+        G = np.empty((len(X), problem.n_ieq_constr))
+        cv = np.empty(len(X))
+        if done.any():
+            members = [ind for ind, k in zip(start, keep, strict=True) if k]
+            kept = [ind for ind, d in zip(members, done, strict=True) if d]
+            F[done] = [ind._F for ind in kept]
+            G[done] = [ind._G for ind in kept]
+            cv[done] = [ind.CV[0] for ind in kept]
+        n_eval = int((~done).sum())
+        if n_eval:
+            F[~done], G[~done] = evaluate_arrays(problem, X[~done], **kwargs)
+            cv[~done] = default_cv(G[~done])
+        n_survive = len(X)
+        n_gen = 0
+        while True:
+            order, rank, crowding = survival.select(F, cv, n_survive, rs)
+            X, F, G, cv = X[order], F[order], G[order], cv[order]
+            n_gen += 1
+            gen = Generation(X=X, F=F, G=G, cv=cv, rank=rank[order], crowding=crowding[order], n_gen=n_gen,
+                             n_eval=n_eval)
+            yield gen
+            if n_gen >= self.termination.n_max_gen:
+                return
+            off = mating.offspring(problem, X, F, cv, gen.crowding, self.n_offsprings, rs, None, kwargs)
+            n_survive = self.pop_size
+            if len(off) == 0:  # pymoo forces termination: a last survival of the population alone
+                order, rank, crowding = survival.select(F, cv, n_survive, rs)
+                yield Generation(X=X[order], F=F[order], G=G[order], cv=cv[order], rank=rank[order],
+                                 crowding=crowding[order], n_gen=n_gen + 1, n_eval=n_eval)
+                return
+            Fo, Go = evaluate_arrays(problem, off, **kwargs)
+            n_eval += len(off)
+            X, F, G = np.concatenate([X, off]), np.concatenate([F, Fo]), np.concatenate([G, Go])
+            cv = np.concatenate([cv, default_cv(Go)])
 
     def _set_optimum(self, **kwargs):
         """NSGA2's: the rank-0 members, or the least infeasible one if none is feasible."""

@@ -336,6 +336,16 @@ def run_nsga2(problem: Problem, settings: SynthesisSettings, stage: str, progres
     nsga2 = NSGA2 if stock else ArrayNSGA2
     algorithm = nsga2(pop_size=settings.pop_size, sampling=start, eliminate_duplicates=True)
     algorithm.setup(problem, termination=get_termination('n_gen', settings.n_gen), seed=settings.seed, verbose=False)
+    if isinstance(algorithm, ArrayNSGA2) and algorithm.runs_on_arrays(problem):
+        gen = None
+        for gen in algorithm.generations(problem):
+            if progress is not None:
+                progress(stage, gen.n_gen, settings.n_gen)
+            if until_feasible and gen.feasible:
+                break
+        assert gen is not None
+        opt = gen.optimum() if gen.feasible else np.empty(0, dtype=int)  # Algorithm.result: none if infeasible
+        return _front(stage, gen.X[opt], gen.F[opt], gen.cv[opt], gen.n_eval)
     while algorithm.has_next():
         algorithm.next()
         if progress is not None:
@@ -346,9 +356,14 @@ def run_nsga2(problem: Problem, settings: SynthesisSettings, stage: str, progres
     opt = res.opt
     if opt is None or len(opt) == 0:
         raise SynthesisError(f'{stage}: no feasible mechanism found')
-    X = np.asarray(opt.get('X'), dtype=float)
-    F = np.asarray(opt.get('F'), dtype=float)
-    CV = np.asarray(opt.get('CV'), dtype=float).reshape(-1)
+    return _front(stage, np.asarray(opt.get('X'), dtype=float), np.asarray(opt.get('F'), dtype=float),
+                  np.asarray(opt.get('CV'), dtype=float).reshape(-1), int(algorithm.evaluator.n_eval))
+
+
+def _front(stage: str, X: np.ndarray, F: np.ndarray, CV: np.ndarray, n_evals: int) -> Front:
+    """The feasible members of an NSGA-II optimum, repeats dropped, ordered along the front."""
+    if len(X) == 0:
+        raise SynthesisError(f'{stage}: no feasible mechanism found')
     keep = CV <= 0
     if not keep.any():
         best = float(CV.min())
@@ -358,4 +373,4 @@ def run_nsga2(problem: Problem, settings: SynthesisSettings, stage: str, progres
     _, uniq = np.unique(np.round(F, 12), axis=0, return_index=True)
     X, F = X[np.sort(uniq)], F[np.sort(uniq)]
     order = np.lexsort((F[:, 1], F[:, 0]))
-    return Front(X=X[order], F=F[order], n_evals=int(algorithm.evaluator.n_eval))
+    return Front(X=X[order], F=F[order], n_evals=n_evals)

@@ -19,6 +19,7 @@ from pymoo.core.individual import calc_cv
 from pymoo.core.population import Population
 from pymoo.core.problem import Problem
 from pymoo.operators.crossover.sbx import SBX
+from pymoo.operators.sampling.rnd import FloatRandomSampling
 from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
 from pymoo.util.misc import random_permutations
 
@@ -313,3 +314,79 @@ def test_screen_stops_where_stock_pymoo_stops():
         except SynthesisError as exc:
             gens.append(str(exc))
     assert seen[False] == seen[True] and len(seen[False]) > 1
+
+
+def _object_generations(algorithm: ArrayNSGA2):
+    """ArrayNSGA2's own loop (next(), Individual objects), each generation read as arrays."""
+    while algorithm.has_next():
+        algorithm.next()
+        pop = algorithm.pop
+        X, F, cv, crowding = nsga_arrays.population_arrays(pop)
+        rank = np.array([ind.data.get('rank', -1) for ind in pop])
+        yield X, F, cv, rank, crowding, algorithm.evaluator.n_eval
+
+
+def _both_ways(problem, pop_size, n_gen, seed, sampling):
+    runs = []
+    for _ in range(2):
+        alg = ArrayNSGA2(pop_size=pop_size, sampling=sampling(), eliminate_duplicates=True)
+        alg.setup(problem, termination=('n_gen', n_gen), seed=seed, verbose=False)
+        assert alg.runs_on_arrays(problem)
+        runs.append(alg)
+    objects = list(_object_generations(runs[0]))
+    arrays = [(g.X, g.F, g.cv, g.rank, g.crowding, g.n_eval) for g in runs[1].generations(problem)]
+    return objects, arrays
+
+
+@pytest.mark.parametrize('seed', [0, 3, 17])
+def test_generations_are_the_object_runs_populations(seed):
+    """ArrayNSGA2.generations: every generation's population (order, X, F, CV, rank, crowding)
+    and evaluation count as ArrayNSGA2's own next() leaves them, on a coarse problem (ties,
+    duplicates, infeasible members) from a random start and from an evaluated one."""
+    problem = Coarse()
+    starts = [lambda: FloatRandomSampling(), lambda: coarse_population(seed, 24, rows=18, problem=problem)]
+    for sampling in starts:
+        objects, arrays = _both_ways(problem, 20, 8, seed, sampling)
+        assert len(objects) == len(arrays) == 8
+        for a, b in zip(objects, arrays, strict=True):
+            for x, y in zip(a[:5], b[:5], strict=True):
+                assert np.array_equal(x, y, equal_nan=True)
+            assert a[5] == b[5]
+
+
+class Pinned(Problem):
+    """Bounds too narrow for two distinct candidates: every offspring is a duplicate."""
+
+    def __init__(self):
+        super().__init__(n_var=2, n_obj=2, n_ieq_constr=1, xl=np.zeros(2), xu=np.full(2, 1e-18))
+
+    def _evaluate(self, x, out, *args, **kwargs):
+        out['F'] = np.column_stack([x[:, 0], -x[:, 1]])
+        out['G'] = np.zeros((len(x), 1))
+
+
+def test_generations_end_where_mating_yields_nothing_as_pymoo():
+    """No new offspring: pymoo forces termination after a last survival; so does generations()."""
+    objects, arrays = _both_ways(Pinned(), 6, 10, 1, lambda: FloatRandomSampling())
+    assert len(objects) == len(arrays) < 10
+    for a, b in zip(objects, arrays, strict=True):
+        assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a[:5], b[:5], strict=True)) and a[5] == b[5]
+
+
+def test_run_nsga2_runs_on_arrays_unless_configured_otherwise(monkeypatch):
+    """run_nsga2 takes generations() (no Individual is made after the start), and ArrayNSGA2's
+    own loop where runs_on_arrays says no: the same front either way."""
+    made = {'n': 0}
+    real_next = ArrayNSGA2.next
+
+    def counted_next(self):
+        made['n'] += 1
+        return real_next(self)
+
+    monkeypatch.setattr(ArrayNSGA2, 'next', counted_next)
+    arrays = run_nsga2(Stage1Problem(PATH, TINY), TINY, 'stage1')
+    assert made['n'] == 0
+    monkeypatch.setattr(ArrayNSGA2, 'runs_on_arrays', lambda self, problem: False)
+    objects = run_nsga2(Stage1Problem(PATH, TINY), TINY, 'stage1')
+    assert made['n'] == TINY.n_gen
+    _fronts_equal(arrays, objects)
