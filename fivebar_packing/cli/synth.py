@@ -234,25 +234,25 @@ class _Progress:
             print(f'{PROG}: {stage} {k}/{n}', file=sys.stderr)
 
 
-def _plot(doc: dict[str, Any], comp: dict[str, Any], out: Path) -> None:
+def _plot(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> None:
     from . import plots
 
     plots.plot_fronts(doc, comp, out)
     plots.plot_profiles(doc, out)
+    plots.plot_path(doc, dense, out)
 
 
-def _plot_async(doc: dict[str, Any], comp: dict[str, Any], out: Path) -> Any:
-    """The fronts and the profiles plotted in one forked process while this one goes on; returns
-    the wait for them, which raises what a plot raised. One process, not one a plot: beside it
-    the warm process retimes the cycle (then draws the path) and this one fits the paper-style
-    profile, and on two cores a second plot process only slowed the retiming, which result.json
-    waits for. Where this process runs threads (a fork could inherit a held lock) or there is
-    one core: here."""
+def _plot_async(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> Any:
+    """The PNG plots, in one forked process while this one goes on; returns the wait for them,
+    which raises what a plot raised. One process, not one a plot: beside it the warm process
+    retimes the cycle and this one fits the paper-style profile, and on two cores a second plot
+    process only slowed the retiming, which result.json waits for. Where this process runs
+    threads (a fork could inherit a held lock) or there is one core: here."""
     if threading.active_count() > 1 or default_workers() < 2 or 'fork' not in mp.get_all_start_methods():
-        _plot(doc, comp, out)
+        _plot(doc, comp, dense, out)
         return lambda: None
     pool = mp.get_context('fork').Pool(1)
-    job = pool.apply_async(_plot, (doc, comp, out))
+    job = pool.apply_async(_plot, (doc, comp, dense, out))
     pool.close()
 
     def wait() -> None:
@@ -340,23 +340,15 @@ def _check_out(out: Path) -> None:
         raise UsageError(f'--out {out}: {base} is not a folder')
 
 
-# the plots under way (in the process that started them): their wait, and the path's plot to draw
-_plotting: list[tuple[Any, dict[str, Any], np.ndarray, Path]] = []
+_plotting: list[Any] = []  # the wait for the plots under way (in the process that started them)
 
 
 def _start_plots(doc: dict[str, Any], comp: dict[str, Any], dense: np.ndarray, out: Path) -> None:
-    _plotting.append((_plot_async(doc, comp, out), doc, dense, out))
+    _plotting.append(_plot_async(doc, comp, dense, out))
 
 
 def _finish_plots() -> None:
-    """The path's plot (here: after the retiming, beside the other plots' process), then the wait."""
-    from . import plots
-
-    wait, doc, dense, out = _plotting.pop()
-    try:
-        plots.plot_path(doc, dense, out)
-    finally:
-        wait()
+    _plotting.pop()()
 
 
 def _cmd_run(args: argparse.Namespace) -> int:

@@ -102,8 +102,24 @@ def dyad_branches(px: np.ndarray, py: np.ndarray, tx: np.ndarray, ty: np.ndarray
     pop = dist.shape[0]
     signs = np.broadcast_to(np.asarray(branches, dtype=float).reshape(len(branches), -1), (len(branches), pop))
     base = crank_branch_signs(dist, same_as_next, np.ones(pop), extremes=(dmax, dmin))
-    theta = np.unwrap(gamma + (signs[:, :, None] * base) * kot, axis=-1)
+    theta = unwrap(gamma + (signs[:, :, None] * base) * kot)
     return DyadBranches(crank=crank, coupler=coupler, theta=theta, reach_min=dmin)
+
+
+def unwrap(p: np.ndarray) -> np.ndarray:
+    """np.unwrap(p, axis=-1) (period 2 pi), the same values: its correction is zero wherever a
+    step is below pi, so it is computed only at the steps that wrap (a few of each row's)."""
+    dd = np.diff(p, axis=-1)
+    wraps = ~(np.abs(dd) < np.pi)  # NaN steps too, as np.unwrap: they spread to the rest of the row
+    correction = np.zeros_like(dd)
+    if wraps.any():
+        d = dd[wraps]
+        dmod = np.mod(d + np.pi, 2 * np.pi) - np.pi
+        dmod[(dmod == -np.pi) & (d > 0)] = np.pi
+        correction[wraps] = dmod - d
+    up = p.copy()
+    up[..., 1:] = p[..., 1:] + correction.cumsum(axis=-1)
+    return up
 
 
 def dyad_inverse(pivot: np.ndarray, tip: np.ndarray, same_as_next: np.ndarray, branch: np.ndarray,
@@ -128,8 +144,18 @@ def count_reversals(theta: np.ndarray, cyclic: bool = True) -> np.ndarray:
     """
     step = np.diff(theta, axis=1)
     direction = np.where(np.abs(step) > DWELL_STEP_RAD, np.sign(step), 0.0)
-    pop, m = direction.shape
     moving = direction != 0
+    # Dwells are compared across, so steps where every row dwells (a repeated point of the
+    # path) drop out; where the rest moves in every row, each step is compared with the last.
+    cols = moving.any(axis=0)
+    if not cols.all():
+        direction, moving = direction[:, cols], moving[:, cols]
+    if moving.all():
+        changes = (direction[:, 1:] != direction[:, :-1]).sum(axis=1)
+        if cyclic and direction.shape[1]:
+            changes = changes + (direction[:, 0] != direction[:, -1])
+        return changes.astype(int)
+    pop, m = direction.shape
     # Carry the last moving direction forward over dwells.
     last_idx = np.where(moving, np.arange(m)[None, :], -1)
     last_idx = np.maximum.accumulate(last_idx, axis=1)

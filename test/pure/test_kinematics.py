@@ -1,11 +1,21 @@
 """Kinematic identities, the paper's derived link lengths, and the reversal count."""
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from fivebar_packing.linkage.kinematics import Mechanism, count_reversals, forward, max_step
+from fivebar_packing.linkage.kinematics import (
+    Mechanism,
+    count_reversals,
+    dyad_branches,
+    dyad_inverse,
+    forward,
+    max_step,
+    unwrap,
+)
 from fivebar_packing.linkage.path import default_points_file, load_points
 from fivebar_packing.synthesis import paper
 from fivebar_packing.synthesis.problems import Stage1Choice, evaluate_stage1, evaluate_stage2
@@ -117,3 +127,52 @@ def test_reversal_count_of_the_paper_gra_c_crank():
     g = paper.TABLE5['gra_c']
     ev = evaluate_stage1(PATH, np.array([[g['xA'], g['yA']]]), branch=-1)
     assert ev.reversals[0] == 4
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), rows=st.integers(1, 4), n=st.integers(1, 40),
+       step=st.sampled_from([0.3, 2.0, 4.0, 20.0]), special=st.booleans())
+def test_unwrap_is_numpys(seed, rows, n, step, special):
+    """kinematics.unwrap gives np.unwrap's values to the bit: steps of exactly +-pi, NaN (which
+    spreads along the row) and inf included."""
+    rng = np.random.default_rng(seed)
+    p = np.cumsum(rng.normal(0.0, step, (rows, n)), axis=-1)
+    if special:
+        p = np.where(rng.random(p.shape) < 0.15, np.pi * rng.choice([-3.0, -1.0, 1.0, 3.0], p.shape), p)
+        p = np.where(rng.random(p.shape) < 0.05, rng.choice([np.nan, np.inf, -np.inf], p.shape), p)
+    with np.errstate(invalid='ignore'):
+        assert np.array_equal(unwrap(p), np.unwrap(p, axis=-1), equal_nan=True)
+
+
+def test_dyad_branches_are_dyad_inverse_per_branch():
+    """Both mirror branches from one dyad_branches call: each as dyad_inverse gives it alone."""
+    path = load_points(default_points_file())
+    rng = np.random.default_rng(5)
+    pivots = rng.uniform(-200.0, 900.0, (30, 2))
+    same = np.zeros(len(path.xy), dtype=bool)
+    both = dyad_branches(pivots[:, 0], pivots[:, 1], path.xy[:, 0], path.xy[:, 1], same, np.array([1.0, -1.0]))
+    for k, b in enumerate((1.0, -1.0)):
+        one = dyad_inverse(pivots, path.xy, same, np.full(30, b))
+        for name in ('crank', 'coupler', 'theta', 'reach_min'):
+            assert np.array_equal(getattr(both.solution(k), name), getattr(one, name), equal_nan=True)
+
+
+def _reversals_one_by_one(row: np.ndarray, cyclic: bool) -> int:
+    steps = [np.sign(d) for d in np.diff(row) if abs(d) > 1e-9]
+    changes = sum(a != b for a, b in itertools.pairwise(steps))
+    return int(changes + (cyclic and len(steps) > 1 and steps[0] != steps[-1]))
+
+
+@settings(max_examples=80, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), rows=st.integers(1, 5), n=st.integers(1, 30),
+       all_dwell=st.floats(0.0, 0.6), some_dwell=st.floats(0.0, 0.6), cyclic=st.booleans())
+def test_count_reversals_counts_each_moving_step_against_the_last(seed, rows, n, all_dwell, some_dwell, cyclic):
+    """Dwells where every row stops (the repeated P) and where only some rows stop: each row's
+    count is that of its moving steps taken one by one."""
+    rng = np.random.default_rng(seed)
+    steps = rng.choice([-1.0, 1.0], (rows, n)) * rng.uniform(0.01, 1.0, (rows, n))
+    steps[:, rng.random(n) < all_dwell] = 0.0
+    steps[rng.random((rows, n)) < some_dwell] = 0.0
+    theta = np.concatenate([np.zeros((rows, 1)), np.cumsum(steps, axis=1)], axis=1)
+    got = count_reversals(theta, cyclic=cyclic)
+    assert got.tolist() == [_reversals_one_by_one(r, cyclic) for r in theta]
