@@ -77,13 +77,15 @@ class PlotJoiner:
 
     def flush(self, now: float) -> None:
         """Pair the waiting feedback with the setpoints now known (`now`: the newest ROS time)."""
-        sp_t = np.array([s[0] for s in self._sp]) if self._sp else np.zeros(0)
+        if not self._waiting:
+            return
+        sp_arr = np.array(self._sp, dtype=float).reshape(-1, 3)  # once a flush: (t, ab, fe) rows
+        sp_t = sp_arr[:, 0]
         while self._waiting:
             t, ab, fe = self._waiting[0]
             sp: tuple[float | None, float | None]
             if sp_t.size and sp_t[0] <= t <= sp_t[-1]:
-                sp = (float(np.interp(t, sp_t, [s[1] for s in self._sp])),
-                      float(np.interp(t, sp_t, [s[2] for s in self._sp])))
+                sp = (float(np.interp(t, sp_t, sp_arr[:, 1])), float(np.interp(t, sp_t, sp_arr[:, 2])))
             elif (sp_t.size and t < sp_t[0]) or now - t > MAX_WAIT_S:
                 sp = (None, None)  # before the setpoints kept, or none came in time: no stream
             else:
@@ -93,7 +95,14 @@ class PlotJoiner:
             self.samples.append((self.seq, Sample(t, sp, (ab, fe))))
 
     def since(self, seq: int) -> list[list[float | None]]:
-        return [s.row() for n, s in self.samples if n > seq]
+        """The rows of the samples after number seq, oldest first (read from the newest end: a
+        frame wants the few made since the last, not the whole window)."""
+        new = []
+        for n, s in reversed(self.samples):
+            if n <= seq:
+                break
+            new.append(s)
+        return [s.row() for s in reversed(new)]
 
 
 def scene_doc(scene: Scene) -> dict[str, Any]:

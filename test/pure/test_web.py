@@ -82,6 +82,22 @@ def test_a_clock_that_goes_back_starts_the_setpoints_again():
     assert j.since(0)[0][1:3] == [2.0, 2.0]
 
 
+def test_since_gives_the_samples_after_a_number_in_order_over_a_full_window():
+    """since(seq) reads from the newest end: the same rows as a scan of the whole window, for a
+    number before the window, inside it, at its end and past it."""
+    j = PlotJoiner(plot_dt=0.02, window_s=1.0)  # 50 samples kept
+    for k in range(400):
+        t = 0.01 * k
+        j.setpoint(t, math.sin(t), math.cos(t))
+        j.feedback(t, math.sin(t) - 0.01, math.cos(t))
+        if k % 7 == 0:
+            j.flush(t)
+    j.flush(10.0)
+    assert len(j.samples) == 50 and j.seq > 50
+    for seq in (-1, 0, j.seq - 50, j.seq - 17, j.seq - 1, j.seq, j.seq + 5):
+        assert j.since(seq) == [s.row() for n, s in j.samples if n > seq]
+
+
 # -- frames and the scene ----------------------------------------------------------------------
 def test_frame_draws_the_linkage_at_the_fed_back_angles_over_the_scene():
     view = CellView()
