@@ -2,8 +2,9 @@
 
 Topics and services (relative; /fivebar by default):
   joint_trajectory      in   trajectory_msgs/JointTrajectory from trajectory_node. Best effort,
-                             keep last 5: the newest setpoint is all that matters, and a
-                             best-effort subscriber never asks the publisher to resend old ones.
+                             keep last 32: the newest setpoint is all that matters, and a
+                             best-effort subscriber never asks the publisher to resend old ones;
+                             deep enough that another publisher's burst does not push it out.
                              No executor callback per message: the native feedback path
                              (native/feedback.hpp) takes the newest one as often as the
                              look-ahead needs (a quarter of it, at most every 8 ms), and
@@ -74,7 +75,12 @@ from ..ros.spin import PolledCallbackGroup, run_node
 from ..ros.streams import describe_streams, publisher_nodes, stream_namer
 from ..ros.windows import raw_to_window
 
-SETPOINT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+# Best effort, keep-last: only each stream's newest window is used, and a late one is never resent.
+# Keep-last is one history for every writer of the topic, so the depth is what keeps the followed
+# stream's newest window in it at a take (every 8 ms, 4-8 windows of the stream at 500-1000 Hz)
+# while another publisher floods the topic in bursts: 32, not 5, which an outside echo of the
+# stream could fill between two takes (test_one_commander, under load).
+SETPOINT_QOS = QoSProfile(depth=32, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
 SHIPPED_EDS = 'hybrid_servo.eds'
 FEEDBACK_PRIORITY = 15  # SCHED_FIFO of the native feedback thread where permitted, below the core's loop
