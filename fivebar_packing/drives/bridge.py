@@ -477,9 +477,10 @@ class CanBridge:
         return (self.bus.drive(cal.node_id).position_counts - cal.zero_offset) / cal.counts_per_rad
 
     # -- status ---------------------------------------------------------------------------------
-    def _poll_state(self) -> None:
-        """Report a state change of the core (on_state), at most one call per change seen."""
-        snap = self.core.snapshot(False)
+    def _poll_state(self, snap: mc.Snapshot | None = None) -> None:
+        """Report a state change of the core (on_state), at most one call per change seen; snap:
+        the core's light snapshot, where the caller has just taken one."""
+        snap = self.core.snapshot(False) if snap is None else snap
         if snap.state_seq != self._state_seq:
             self._state_seq = snap.state_seq
             self.state, self.reason = BridgeState[snap.state.name], snap.reason
@@ -487,9 +488,10 @@ class CanBridge:
                 self.on_state(self.state, self.reason)
 
     def poll(self) -> mc.Snapshot:
-        """The core's light snapshot (no histograms); reports a state change first."""
-        self._poll_state()
-        return self.core.snapshot(False)
+        """The core's light snapshot (no histograms), after reporting a state change it shows."""
+        snap = self.core.snapshot(False)
+        self._poll_state(snap)
+        return snap
 
     def positions(self) -> list[float]:
         return [a.position for a in self.core.snapshot(False).axes]

@@ -87,7 +87,11 @@ FEEDBACK_PRIORITY = 15  # SCHED_FIFO of the native feedback thread where permitt
 # The owner's SCHED_FIFO where permitted: its bring-up and recover (SDO steps with timeouts, and
 # canopen's notifier, which inherits it) progress on a loaded host.
 OWNER_PRIORITY = 15
-OWNER_POLL_S = 0.02  # the owner thread's state poll between requests: a state change is reported within it
+# The owner thread's state poll between requests: a state change is reported within it. The core
+# holds the drives itself on a fault, so the report only tells trajectory_node to hold (or, on
+# "ready", to restart) and the observers; 50 ms is soon enough for both, and a Python wake of
+# the owner costs about 0.2 ms, 1 % of a core at 50 Hz.
+OWNER_POLL_S = 0.05
 AXES = ('crank_ab', 'crank_fe')  # parameter prefixes of the two drives
 # A recover waits for a bring-up in progress and then its own (bring-up timeouts: 2 s boot-up and
 # 0.5 s per SDO step and state, for each drive).
