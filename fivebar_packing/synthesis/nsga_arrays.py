@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 from pymoo.algorithms.moo.nsga2 import NSGA2, binary_tournament
+from pymoo.core.callback import Callback
 from pymoo.core.crossover import Crossover
 from pymoo.core.duplicate import DefaultDuplicateElimination, default_attr
 from pymoo.core.evaluator import Evaluator
@@ -38,6 +39,7 @@ from pymoo.core.variable import get as variable_value
 from pymoo.operators.selection.tournament import TournamentSelection
 from pymoo.operators.survival.rank_and_crowding import RankAndCrowding
 from pymoo.operators.survival.rank_and_crowding.metrics import FunctionalDiversity, calc_crowding_distance
+from pymoo.termination.max_gen import MaximumGenerationTermination
 from pymoo.util import default_random_state
 from pymoo.util.misc import cdist, random_permutations
 from pymoo.util.randomized_argsort import randomized_argsort
@@ -417,9 +419,6 @@ class ArrayNSGA2(NSGA2):
         """Whether generations() applies: this class's own survival, mating and evaluator with
         the defaults that the array steps repeat, nothing that watches the individuals
         (callback, archive, history), and a termination by generations alone."""
-        from pymoo.core.callback import Callback
-        from pymoo.termination.max_gen import MaximumGenerationTermination
-
         ev = self.evaluator
         return (type(self.survival) is ArrayRankAndCrowding and self.survival.applies(problem)
                 and self.survival.default_crowding

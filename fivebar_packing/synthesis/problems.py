@@ -330,7 +330,8 @@ def run_nsga2(problem: Problem, settings: SynthesisSettings, stage: str, progres
     screen that only asks whether there is one: NSGA-II's survival keeps feasible candidates
     before infeasible ones, so once there is one there is one at the last generation too).
     stock: pymoo's own NSGA2 throughout (the same front, more slowly: for comparisons); else
-    ArrayNSGA2, which does pymoo's per-generation bookkeeping on arrays.
+    ArrayNSGA2, run generation by generation on arrays (ArrayNSGA2.generations) where its
+    configuration allows, else through its own next().
     """
     start = seeded_start(problem, settings, stock) if settings.oversample > 1 else FloatRandomSampling()
     nsga2 = NSGA2 if stock else ArrayNSGA2
