@@ -213,15 +213,17 @@ class ArrayMating(Mating):
         mutate = random_state.random(size=len(Xc)) <= variable_value(mut.prob, size=len(Xc))
         return np.where(mutate[:, None], Xm, Xc)
 
-    def _unique(self, new: np.ndarray, X: np.ndarray, off: np.ndarray) -> np.ndarray:
-        """DefaultDuplicateElimination.do(new, pop, off): the rows of new with no earlier row of
-        new, no parent and no offspring so far within epsilon. pymoo filters in three steps;
-        whether a row goes depends on that row's distances alone, so one cdist decides alike."""
-        eps = self.eliminate_duplicates.epsilon
-        close = cdist(new, np.concatenate([new, X, off])) <= eps
+    def duplicates(self, new: np.ndarray, X: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Which rows of new DefaultDuplicateElimination.do(new, pop, off) removes: those within
+        epsilon of an earlier row of new, of a parent or of an offspring so far. pymoo filters in
+        three steps; whether a row goes depends on that row's distances alone, so one cdist
+        decides alike."""
+        close = cdist(new, np.concatenate([new, X, off])) <= self.eliminate_duplicates.epsilon
         n = len(new)
-        dup = np.tril(close[:, :n], k=-1).any(axis=1) | close[:, n:].any(axis=1)
-        return new[~dup]
+        return np.tril(close[:, :n], k=-1).any(axis=1) | close[:, n:].any(axis=1)
+
+    def _unique(self, new: np.ndarray, X: np.ndarray, off: np.ndarray) -> np.ndarray:
+        return new[~self.duplicates(new, X, off)]
 
 
 def set_evaluated(pop: Population, out: dict[str, Any]) -> None:
@@ -450,10 +452,8 @@ class ArrayNSGA2(NSGA2):
         else:
             X = np.asarray(start(problem, self.pop_size, random_state=rs, **kwargs).get('X'), dtype=float)
             done = np.zeros(len(X), dtype=bool)
-        D = cdist(X, X)
-        D[np.triu_indices(len(X))] = np.inf
-        D[np.isnan(D)] = np.inf
-        keep = ~np.any(D <= self.eliminate_duplicates.epsilon, axis=1)
+        none = np.empty((0, problem.n_var))
+        keep = ~mating.duplicates(X, none, none)  # Initialization's elimination: within the sampling
         X, done = X[keep], done[keep]
         F = np.empty((len(X), problem.n_obj))
         G = np.empty((len(X), problem.n_ieq_constr))
